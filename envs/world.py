@@ -1,0 +1,904 @@
+"""The intersection world: scripted traffic and pedestrians on a pymunk space, state in flat arrays.
+
+Slots ``0 .. V-1`` hold vehicles and ``V .. V+P-1`` pedestrians (``V = max_vehicles``,
+``P = max_pedestrians``); ``active`` marks the live ones. Every agent is a kinematic pymunk body:
+each physics step the vectorised controllers compute velocities for all slots, one batch call hands
+them to pymunk, pymunk moves the bodies and detects contacts, and one batch call reads the poses
+back into the arrays. There is no per-agent Python in the step except spawning and despawning.
+
+Behaviour (all vectorised over slots):
+
+* Vehicles follow routes (inbound lane -> connector -> outbound lane) with IDM longitudinal control
+  and a curvature feed-forward plus heading/lateral feedback steering law on a kinematic bicycle.
+  Leaders are vehicles on a shared stretch of lane (pair tables from :class:`envs.layout.Layout`).
+* Junction access: a vehicle near its stop line asks for the junction. It gets it when its signal
+  allows (green, or yellow too close to stop), or, without signals, when it has priority or an
+  accepted gap (minor arms stop first), and no vehicle already granted on a crossing route is still
+  inside the conflict zone. Simultaneous requests on crossing routes are resolved by priority.
+* Vehicles stop before any crossing that a pedestrian occupies; pedestrians step out only when
+  their signal (if any) allows, their hesitation has passed and every vehicle that could reach the
+  crossing can still stop comfortably.
+"""
+
+from __future__ import annotations
+
+import bisect
+import math
+from typing import Any
+
+import numpy as np
+import pymunk
+import pymunk.batch as pb
+
+from .config import (
+    DRIVER_STYLES,
+    PEDESTRIAN,
+    PEDESTRIAN_RADIUS_M,
+    VEHICLE_CLASSES,
+    LayoutConfig,
+    WorldConfig,
+)
+from .geometry import world_to_target
+from .layout import Layout, sample_layout
+from .signals import PED_WALK, VEH_GREEN, VEH_YELLOW, SignalPlan
+
+__all__ = ["World", "STATE_FIELDS"]
+
+STATE_FIELDS = ("x", "y", "v", "a", "yaw_rate")
+COLL_VEHICLE, COLL_PEDESTRIAN = 1, 2
+B_MAX = 8.0  # hard braking limit, m/s^2
+STEER_MAX = 0.6  # rad
+PED_SAFE_DECEL = 2.5  # a pedestrian steps out only if approaching vehicles can stop at this decel
+
+
+class _FlatTable:
+    """A :class:`PathTable` flattened to [P * S, ...] so per-slot lookups are one ``take``."""
+
+    def __init__(self, table, vcurve: np.ndarray | None = None):
+        P, S = table.heading.shape
+        self.S, self.ds, self.inv_ds = S, table.ds, 1.0 / table.ds
+        self.xy = np.ascontiguousarray(table.xy.reshape(P * S, 2))
+        self.heading = table.heading.reshape(-1).copy()
+        self.cos, self.sin = np.cos(self.heading), np.sin(self.heading)
+        self.normal = np.stack((-self.sin, self.cos), axis=1)
+        self.kappa = table.kappa.reshape(-1).copy()
+        # curvature averaged over the next ~2 m: the steering feed-forward looks a little ahead
+        n = max(1, int(round(2.0 / table.ds)))
+        k = np.cumsum(np.pad(table.kappa, ((0, 0), (0, n))), axis=1)
+        self.kappa_ff = ((k[:, n:] - k[:, :-n]) / n).reshape(-1)
+        self.vcurve = None if vcurve is None else vcurve.reshape(-1).copy()
+
+
+class World:
+    """A running intersection scenario. See the module docstring for the model.
+
+    Parameters
+    ----------
+    config: a :class:`WorldConfig` (or a dict for :meth:`WorldConfig.from_dict`).
+    seed: seed of the world's ``np.random.Generator``; :meth:`reset` may pass a new one.
+    """
+
+    def __init__(self, config: WorldConfig | dict[str, Any] | None = None, seed: int | None = None):
+        if config is None:
+            config = WorldConfig()
+        elif isinstance(config, dict):
+            config = WorldConfig.from_dict(config)
+        elif not isinstance(config, WorldConfig):
+            raise TypeError(f"config must be a WorldConfig or a dict, got {type(config).__name__}")
+        self.config = config
+        tc = config.traffic
+        self.V, self.P = tc.max_vehicles, tc.max_pedestrians
+        self.A = self.V + self.P
+        self.layout: Layout | None = None
+        self._raster = None
+        self._layout_cache: dict[LayoutConfig, Layout] = {}
+        self._alloc()
+        self._build_space()
+        self.reset(seed=seed)
+
+    # ------------------------------------------------------------------------------------------
+    # allocation
+    def _alloc(self) -> None:
+        A, V = self.A, self.V
+        f = np.float64
+        self.pos = np.zeros((A, 2), f)
+        self.heading = np.zeros(A, f)
+        self.speed = np.zeros(A, f)
+        self.accel = np.zeros(A, f)
+        self.yaw_rate = np.zeros(A, f)
+        self.length = np.zeros(A, f)
+        self.width = np.zeros(A, f)
+        self.cls = np.zeros(A, np.int8)
+        self.cls[V:] = PEDESTRIAN
+        self.active = np.zeros(A, bool)
+        self.agent_id = np.full(A, -1, np.int64)
+        self.path = np.zeros(A, np.intp)  # route (vehicles) or pedestrian path index
+        self.s = np.zeros(A, f)  # arc length of the agent's centre along its path
+        self.collided = np.zeros(A, bool)
+        # vehicle behaviour parameters
+        self.v_des = np.zeros(V, f)
+        self.headway = np.ones(V, f)
+        self.a_max = np.ones(V, f)
+        self.b_comf = np.ones(V, f)
+        self.s0 = np.ones(V, f)
+        self.gap_accept = np.ones(V, f)
+        self.lat_acc = np.ones(V, f)
+        self.committed = np.zeros(V, bool)
+        self.stopped_at_line = np.zeros(V, bool)
+        self.wait_s = np.zeros(V, f)
+        self.external = np.zeros(V, bool)  # controlled from outside (a learning agent)
+        self.ext_accel = np.zeros(V, f)
+        self.ext_steer = np.zeros(V, f)
+        self.lat_err = np.zeros(V, f)
+        # pedestrians
+        P = self.P
+        self.ped_v_des = np.zeros(P, f)
+        self.ped_offset = np.zeros(P, f)
+        self.ped_phase = np.zeros(P, np.int8)  # 0 before its crossing, 1 on it, 2 past it
+        self.ped_hesitate = np.zeros(P, f)
+        self._ped_walk_speed = np.zeros(P, f)
+        self._ped_s_hold = np.full(P, np.inf)
+        self._ped_s_new = np.zeros(P, f)
+        self._ped_base = np.zeros(P, np.intp)
+        self._ped_act_f = np.zeros(P, f)
+        # cached by the decision layer / at spawn for the per-step controller
+        self._lead = np.arange(V)
+        self._lead_c = np.full(V, -np.inf)  # gap to leader = s[lead] - s - lead_c; -inf: none
+        self._stop_c = np.full(V, np.inf)
+        self._base = np.zeros(V, np.intp)
+        self._idm_c = np.zeros(V, f)
+        self._sqrt_lat = np.ones(V, f)
+        self._k_head = np.zeros(V, f)
+        self._steer_c = np.zeros(V, f)
+        self._veh_act_f = np.zeros(V, f)
+        self._s_end = np.full(A, np.inf)
+        # slot-pair tables, refreshed for a slot when it spawns (routes change only then)
+        self._pair_vv = np.zeros((V, V, 3))
+        self._pair_vv[..., 0], self._pair_vv[..., 1] = np.nan, np.nan
+        self._zone_vv = np.full((V, V, 2), np.nan)  # [i, j]: zone on j's route with respect to i's
+        self._conf_vv = np.zeros((V, V), bool)
+        self._n_external = 0
+        self._any_contact = False
+        self._arange_v = np.arange(V)
+        # physics records
+        self._vel_rec = np.zeros((A, 3), f)
+        self._park = np.stack((-1.0e4 - 30.0 * np.arange(A), np.full(A, -1.0e4)), axis=1)
+
+    def _build_space(self) -> None:
+        self.space = pymunk.Space()
+        self.bodies: list[pymunk.Body] = []
+        self.shapes: list[pymunk.Shape] = []
+        ped_filter = pymunk.ShapeFilter(group=1)  # pedestrians pass each other (no crowd model)
+        for i in range(self.A):
+            b = pymunk.Body(body_type=pymunk.Body.KINEMATIC)
+            b.position = tuple(self._park[i])
+            if i < self.V:
+                sh = pymunk.Poly.create_box(b, VEHICLE_CLASSES[0][1:3])
+                sh.collision_type = COLL_VEHICLE
+            else:
+                sh = pymunk.Circle(b, PEDESTRIAN_RADIUS_M)
+                sh.collision_type = COLL_PEDESTRIAN
+                sh.filter = ped_filter
+            sh.slot = i
+            self.space.add(b, sh)
+            self.bodies.append(b)
+            self.shapes.append(sh)
+        self._shape_class = np.zeros(self.V, np.int8)
+        self.space.on_collision(COLL_VEHICLE, COLL_VEHICLE, begin=self._on_contact)
+        self.space.on_collision(COLL_VEHICLE, COLL_PEDESTRIAN, begin=self._on_contact)
+        self._vel_flags = pb.BodyFields.VELOCITY | pb.BodyFields.ANGULAR_VELOCITY
+        lay = pb.get_body_layout(self._vel_flags)
+        assert lay[pb.BodyFields.VELOCITY] == (0, 2) and lay[pb.BodyFields.ANGULAR_VELOCITY] == (2, 1)
+        self._vel_buf = pb.Buffer()
+        self._vel_buf.set_float_buf(self._vel_rec)
+        self._pose_flags = pb.BodyFields.POSITION | pb.BodyFields.ANGLE
+        lay = pb.get_body_layout(self._pose_flags)
+        assert lay[pb.BodyFields.ANGLE] == (0, 1) and lay[pb.BodyFields.POSITION] == (1, 2)
+        self._pose_buf = pb.Buffer()
+        ids = pb.Buffer()
+        pb.get_space_bodies(self.space, pb.BodyFields.BODY_ID, ids)
+        assert list(np.frombuffer(ids.int_buf(), dtype=np.uintp)) == [b.id for b in self.bodies]
+
+    def _on_contact(self, arbiter, space, data) -> None:
+        a, b = arbiter.shapes
+        ia, ib = a.slot, b.slot
+        self.collided[ia] = self.collided[ib] = True
+        self._any_contact = True
+        self.contacts.append((self.time, int(self.agent_id[ia]), int(self.agent_id[ib]), ia, ib))
+
+    # ------------------------------------------------------------------------------------------
+    def reset(self, seed: int | None = None, layout: LayoutConfig | None = None) -> None:
+        """Start a new scenario: new layout (if random or given), empty junction, then warm-up."""
+        if seed is not None or not hasattr(self, "rng"):
+            self.rng = np.random.default_rng(seed)
+        cfg = self.config
+        if layout is not None:
+            lc = layout
+        elif cfg.random_layout:
+            lc = sample_layout(self.rng)
+        else:
+            lc = cfg.layout
+        if self.layout is None or self.layout.config != lc:
+            if lc not in self._layout_cache:
+                if len(self._layout_cache) > 32:
+                    self._layout_cache.clear()
+                self._layout_cache[lc] = Layout(lc)
+            self.layout = self._layout_cache[lc]
+            self._raster = None
+            self._prepare_layout_arrays()
+        L = self.layout
+        crossing = float(L.cross_length[L.cross_drawn].max()) + 2.0
+        self.signals = SignalPlan(L.config, crossing, offset_s=float(self.rng.uniform(0, 1e4)))
+        self._decide_every = cfg.steps_per_decision
+        self._decide_dt = cfg.steps_per_decision * cfg.dt
+        self._control_every = cfg.steps_per_control
+        self._control_dt = cfg.steps_per_control * cfg.dt
+        self._progress_time = 0.0
+        k = len(L.arms)
+        rates = np.concatenate((np.full(k, cfg.traffic.vehicle_rate_per_arm),
+                                np.full(k, cfg.traffic.pedestrian_rate_per_arm if self.P else 0.0)))
+        self._arrival_p = 1.0 - np.exp(-rates * self._decide_dt)
+        self.time = 0.0
+        self.step_count = 0
+        self._next_id = 0
+        self.contacts: list[tuple] = []
+        self.committed[:] = False
+        for i in range(self.A):
+            self._despawn(i)
+        self.external[:] = False
+        self._n_external = 0
+        self.heading[:] = 0.0
+        self.s[:] = 0.0
+        H = cfg.history_len
+        self.hist_xy = np.zeros((H, self.A, 2))
+        self.hist_heading = np.zeros((H, self.A))
+        self.hist_state = np.zeros((H, self.A, 3))  # v, a, yaw_rate
+        self.hist_id = np.full((H, self.A), -1, np.int64)
+        self.hist_time = np.full(H, -np.inf)
+        self.hist_ptr = -1
+        self.samples = 0
+        self._veh_sig, self._ped_sig = self.signals.state(self.time)
+        n_warm = int(round(cfg.traffic.warmup_s / cfg.dt))
+        n_warm -= n_warm % cfg.steps_per_sample
+        for _ in range(n_warm):
+            self._step_once()
+        self.contacts.clear()
+        self.collided[:] = False
+
+    def _prepare_layout_arrays(self) -> None:
+        L = self.layout
+        self._arm_routes = L.routes_by_arm
+        self._arm_peds = [np.flatnonzero((L.ped_entry_arm == a.index) & ~L.ped_jaywalk) for a in L.arms]
+        self._arm_jay = [np.flatnonzero((L.ped_entry_arm == a.index) & L.ped_jaywalk) for a in L.arms]
+        # pair tables packed for one fancy-index per step
+        self._pair = np.stack((L.follow_lo, L.follow_hi, L.follow_offset), axis=-1)
+        self._zone = np.stack((L.zone_in, L.zone_out), axis=-1)
+        self._n_cross = len(L.cross_arm)
+        V, P = self.V, self.P
+        K = L.route_cross.shape[1]
+        self._vc_id = np.full((V, K), self._n_cross, np.intp)
+        self._vc_s0 = np.full((V, K), np.inf)
+        self._vc_s1 = np.full((V, K), -np.inf)
+        self._v_stopline = np.zeros(V)
+        self._v_lane = np.full(V, -1, np.intp)  # entry lane of each live vehicle (-1: free slot)
+        self._route_lane = L.route_entry_arm * 4 + L.route_entry_lane
+        self._v_arm = np.zeros(V, np.intp)
+        self._v_major = np.zeros(V, bool)
+        self._v_rank = np.zeros(V, np.int64)
+        self._pc = np.full(P, self._n_cross, np.intp)
+        self._pc_kerb = np.full(P, np.inf)
+        self._pc_s1 = np.full(P, np.inf)
+        self._pc_sigarm = np.full(P, len(L.arms), np.intp)
+        self._ped_sig_ext = np.zeros(len(L.arms) + 1, np.uint8)
+        self._no_cross = np.zeros(self._n_cross + 1, bool)
+        self._signalized = L.config.signalized
+        self._occupied = self._no_cross
+        self._cross_sig_arm = np.where(L.cross_drawn, L.cross_arm, -1)
+        tc = self.config.traffic
+        self._arm_route_cdf = []
+        for routes in self._arm_routes:
+            w = np.asarray(tc.turn_weights)[L.route_turn[routes]]
+            if w.sum() <= 0:  # this arm offers none of the weighted turns: use its routes evenly
+                w = np.ones(len(routes))
+            self._arm_route_cdf.append((routes, list(np.cumsum(w) / w.sum())))
+        self._class_cdf = list(np.cumsum(tc.class_mix) / sum(tc.class_mix))
+        self._style_cdf = list(np.cumsum(tc.style_weights) / sum(tc.style_weights))
+        self._tab = _FlatTable(L.veh, vcurve=L.route_vcurve_ref)
+        self._ptab = _FlatTable(L.ped)
+
+    def _park_body(self, i: int) -> None:
+        b = self.bodies[i]
+        b.position = tuple(self._park[i])
+        b.velocity = (0.0, 0.0)
+        b.angular_velocity = 0.0
+        self.pos[i] = self._park[i]
+        self._vel_rec[i] = 0.0
+
+    def _despawn(self, i: int) -> None:
+        """Free slot ``i``; the controller then leaves it at rest (zero gains)."""
+        self.active[i] = False
+        self.agent_id[i] = -1
+        self.speed[i] = self.accel[i] = self.yaw_rate[i] = 0.0
+        self._s_end[i] = np.inf
+        self._park_body(i)
+        V = self.V
+        if i < V:
+            self.a_max[i], self.v_des[i], self._k_head[i] = 0.0, 1.0, 0.0
+            self._steer_c[i] = self._veh_act_f[i] = 0.0
+            self.lat_err[i] = 0.0
+            self._stop_c[i] = np.inf
+            stale = self._lead == i
+            self._lead[stale] = np.flatnonzero(stale)
+            self._lead_c[stale] = -np.inf
+            self._pair_vv[:, i, 0] = np.inf
+            self._conf_vv[:, i] = False
+            self._conf_vv[i, :] = False
+            self._vc_s0[i] = np.inf
+            self._vc_s1[i] = -np.inf
+            self._v_lane[i] = -1
+            self.committed[i] = False
+            if self.external[i]:
+                self.external[i] = False
+                self._n_external -= 1
+        else:
+            self._ped_walk_speed[i - V] = 0.0
+            self._ped_act_f[i - V] = 0.0
+            self._ped_s_hold[i - V] = np.inf
+            self.ped_phase[i - V] = 2
+
+    # ------------------------------------------------------------------------------------------
+    # spawning
+    def _new_id(self) -> int:
+        self._next_id += 1
+        return self._next_id - 1
+
+    def _arrivals(self) -> None:
+        """Poisson arrivals at every arm end for one decision period (one random draw)."""
+        u = self.rng.random(self._arrival_p.shape[0])
+        hit = u < self._arrival_p
+        if not hit.any():
+            return
+        k = len(self.layout.arms)
+        for j in np.flatnonzero(hit):
+            if j < k:
+                self._arrive_vehicle(int(j))
+            else:
+                self._arrive_pedestrian(int(j - k))
+
+    def _arrive_vehicle(self, a: int) -> None:
+        tc, rng = self.config.traffic, self.rng
+        u = rng.random(4)
+        routes, cdf = self._arm_route_cdf[a]
+        route = int(routes[min(bisect.bisect_right(cdf, u[0]), len(routes) - 1)])
+        c = min(bisect.bisect_right(self._class_cdf, u[1]), 2)
+        style = min(bisect.bisect_right(self._style_cdf, u[2]), 2)
+        noise = float(np.clip(rng.normal(0.0, tc.speed_noise), -0.3, 0.3))
+        self.spawn_vehicle(route, cls=c, style=style, speed_noise=noise)
+
+    def spawn_vehicle(self, route: int, cls: int = 0, style: int = 1, speed_noise: float = 0.0,
+                      s: float | None = None, speed: float | None = None, external: bool = False) -> int:
+        """Place a vehicle on ``route`` (at its start by default). Returns the slot, or -1 if the
+        lane entry is occupied or every vehicle slot is in use."""
+        L = self.layout
+        length, width = VEHICLE_CLASSES[cls][1:3]
+        s_c = length / 2 if s is None else float(s)
+        if s is None:  # cheap test first: the entry of this lane must be clear
+            same = self._v_lane == self._route_lane[route]
+            if (same & (self.s[: self.V] - self.length[: self.V] * 0.5 < length + 4.0)).any():
+                return -1
+        free = np.flatnonzero(~self.active[: self.V])
+        if len(free) == 0:
+            return -1
+        # clear of every vehicle sharing this stretch of lane?
+        act = np.flatnonzero(self.active[: self.V])
+        v0 = L.config.speed_limit_mps * DRIVER_STYLES[list(DRIVER_STYLES)[style]][0] * (1 + speed_noise)
+        v_init = v0 if speed is None else float(speed)
+        lead, lead_c = None, -np.inf
+        if len(act):
+            pr = self.path[act]
+            lo, hi, off = (self._pair[route, pr, k] for k in range(3))
+            sj = self.s[act] - off
+            shared = (sj + self.length[act] / 2 >= lo) & (sj - self.length[act] / 2 <= hi)
+            gap = np.abs(sj - s_c) - (self.length[act] + length) / 2
+            if np.any(shared & (gap < 4.0)):
+                return -1
+            ahead = shared & (sj > s_c)
+            if np.any(ahead):
+                j = np.argmin(np.where(ahead, sj, np.inf))
+                safe_v = math.sqrt(max(0.0, 2.0 * 2.0 * max(gap[j] - 3.0, 0.0))) + self.speed[act[j]]
+                v_init = min(v_init, safe_v)
+                lead = int(act[j])
+                lead_c = off[j] + (self.length[lead] + length) / 2
+        i = int(free[0])
+        name = list(DRIVER_STYLES)[style]
+        fv, T, amax, bc, s0, gap_acc, alat = DRIVER_STYLES[name]
+        # a pedestrian may already be on a crossing ahead: start able to stop for it
+        cid, cs0 = L.route_cross[route], L.route_cross_s0[route]
+        occ = self._occupied[np.where(cid >= 0, cid, self._n_cross)] & (cs0 > s_c + length / 2 - 0.2)
+        stop_c = np.inf
+        if occ.any():
+            stop_front = float(cs0[occ].min()) - 1.0
+            stop_c = stop_front - length / 2 + s0 - 0.5
+            room = stop_front - (s_c + length / 2) - 1.0
+            if room < 0.5:
+                return -1
+            v_init = min(v_init, math.sqrt(2.0 * 3.0 * room))
+        self.v_des[i] = max(2.0, L.config.speed_limit_mps * fv * (1.0 + speed_noise))
+        self.headway[i], self.a_max[i], self.b_comf[i], self.s0[i] = T, amax, bc, s0
+        self.gap_accept[i], self.lat_acc[i] = gap_acc, alat
+        self.committed[i] = False
+        self.stopped_at_line[i] = False
+        self.wait_s[i] = 0.0
+        self.external[i] = external
+        self._n_external += int(external)
+        self.ext_accel[i] = self.ext_steer[i] = 0.0
+        self._set_agent(i, route, s_c, max(0.0, v_init), cls, length, width)
+        self._refresh_pairs(i, route)
+        self._lead[i] = i if lead is None else lead
+        self._lead_c[i] = lead_c
+        self._stop_c[i] = stop_c
+        self._base[i] = route * self._tab.S
+        self._idm_c[i] = 1.0 / (2.0 * math.sqrt(amax * bc))
+        self._sqrt_lat[i] = math.sqrt(alat)
+        self._k_head[i] = 2.0
+        self._steer_c[i] = math.tan(STEER_MAX) / (0.6 * length)
+        self._veh_act_f[i] = 1.0
+        self._s_end[i] = L.veh.length[route] + length / 2
+        if self._shape_class[i] != cls:
+            old = self.shapes[i]
+            self.space.remove(old)
+            sh = pymunk.Poly.create_box(self.bodies[i], (length, width))
+            sh.collision_type = COLL_VEHICLE
+            sh.slot = i
+            self.space.add(sh)
+            self.shapes[i] = sh
+            self._shape_class[i] = cls
+        return i
+
+    def _refresh_pairs(self, i: int, route: int) -> None:
+        """Slot-pair and per-slot route tables for a vehicle that just took slot ``i``."""
+        V, L = self.V, self.layout
+        p = self.path[:V]
+        act = self.active[:V]
+        half = self.length[:V] * 0.5
+        row = self._pair[route, p].copy()  # i follows j
+        row[:, 0] -= half
+        row[:, 1] += half
+        row[~act, 0] = np.inf
+        col = self._pair[p, route].copy()  # j follows i
+        col[:, 0] -= half[i]
+        col[:, 1] += half[i]
+        self._pair_vv[i] = row
+        self._pair_vv[:, i] = col
+        self._pair_vv[i, i, 0] = np.inf
+        self._zone_vv[i] = self._zone[p, route]
+        self._zone_vv[:, i] = self._zone[route, p]
+        self._conf_vv[i] = L.conflict[route, p] & act
+        self._conf_vv[:, i] = L.conflict[p, route] & act
+        self._conf_vv[i, i] = False
+        K = L.route_cross.shape[1]
+        cid = L.route_cross[route]
+        self._vc_id[i, :K] = np.where(cid >= 0, cid, self._n_cross)
+        self._vc_s0[i, :K] = L.route_cross_s0[route]
+        self._vc_s1[i, :K] = L.route_cross_s1[route] + 0.5
+        self._v_stopline[i] = L.route_s_stop[route]
+        self._v_lane[i] = self._route_lane[route]
+        self._v_arm[i] = L.route_entry_arm[route]
+        self._v_major[i] = L.route_major[route]
+        self._v_rank[i] = L.route_rank[route]
+
+    def _set_agent(self, i, path, s, v, cls, length, width) -> None:
+        table = self.layout.veh if i < self.V else self.layout.ped
+        k = table.index(s)
+        self.path[i], self.s[i] = path, s
+        self.pos[i] = table.xy[path, k]
+        self.heading[i] = table.heading[path, k]
+        if i >= self.V:
+            h = self.heading[i]
+            self.pos[i] += self.ped_offset[i - self.V] * np.array([-math.sin(h), math.cos(h)])
+        self.speed[i], self.accel[i], self.yaw_rate[i] = v, 0.0, 0.0
+        self.cls[i], self.length[i], self.width[i] = cls, length, width
+        self.active[i] = True
+        self.agent_id[i] = self._new_id()
+        if i < self.V:
+            self.lat_err[i] = 0.0
+        b = self.bodies[i]
+        b.position = (float(self.pos[i, 0]), float(self.pos[i, 1]))
+        b.angle = float(self.heading[i])
+
+    def _arrive_pedestrian(self, a: int) -> None:
+        tc, rng = self.config.traffic, self.rng
+        u = rng.random(5)
+        options = self._arm_jay[a] if u[0] < tc.jaywalk_probability else self._arm_peds[a]
+        q = int(options[int(u[1] * len(options))])
+        lo, hi = tc.pedestrian_speed_range_mps
+        h0, h1 = tc.hesitation_range_s
+        self.spawn_pedestrian(q, lo + (hi - lo) * u[2], h0 + (h1 - h0) * u[3], -0.6 + 1.2 * u[4])
+
+    def spawn_pedestrian(self, path: int, speed: float, hesitation_s: float = 0.0, offset_m: float = 0.0) -> int:
+        """Place a pedestrian at the start of pedestrian path ``path``; -1 if no slot is free or
+        another pedestrian stands on the spot."""
+        V = self.V
+        free = np.flatnonzero(~self.active[V:])
+        if len(free) == 0:
+            return -1
+        same = self.active[V:] & (self.path[V:] == path) & (self.s[V:] < 1.2)
+        if same.any():
+            return -1
+        i = int(free[0])
+        j = V + i
+        self.ped_v_des[i], self.ped_hesitate[i], self.ped_offset[i] = speed, hesitation_s, offset_m
+        L = self.layout
+        c = int(L.ped_cross[path])
+        self.ped_phase[i] = 0 if c >= 0 else 2
+        self._pc[i] = c if c >= 0 else self._n_cross
+        self._pc_kerb[i] = L.ped_cross_s0[path] - 0.6
+        self._pc_s1[i] = L.ped_cross_s1[path] + 0.3
+        self._pc_sigarm[i] = L.cross_arm[c] if (c >= 0 and L.cross_drawn[c]) else len(L.arms)
+        r = PEDESTRIAN_RADIUS_M
+        self._set_agent(j, path, 0.0, speed, PEDESTRIAN, 2 * r, 2 * r)
+        self._ped_base[i] = path * self._ptab.S
+        self._ped_walk_speed[i] = speed
+        self._ped_s_hold[i] = np.inf
+        self._ped_act_f[i] = 1.0
+        self._s_end[j] = self.layout.ped.length[path]
+        return j
+
+    # ------------------------------------------------------------------------------------------
+    def step(self, n: int = 1) -> None:
+        """Advance ``n`` physics steps of ``config.dt``."""
+        for _ in range(int(n)):
+            self._step_once()
+
+    def _step_once(self) -> None:
+        cfg = self.config
+        k = self.step_count
+        if k % self._control_every == 0:
+            if k % self._decide_every == 0:
+                self._decide()
+            self._control(self._control_dt)
+            # arc lengths only change here: agents past their path's end leave
+            done = self.s > self._s_end
+            if done.any():
+                for i in np.flatnonzero(done):
+                    self._despawn(int(i))
+            pb.set_space_bodies(self.space, self._vel_flags, self._vel_buf)
+        # pymunk keeps a kinematic body's velocity until it is set again
+        if self._any_contact:
+            self.collided[:] = False
+            self._any_contact = False
+        self.space.step(cfg.dt)
+        self._pose_buf.clear()
+        pb.get_space_bodies(self.space, self._pose_flags, self._pose_buf)
+        poses = np.frombuffer(self._pose_buf.float_buf(), dtype=np.float64).reshape(self.A, 3)
+        self.pos[:] = poses[:, 1:3]
+        self.heading[:] = poses[:, 0]
+        self.time += cfg.dt
+        self.step_count = k + 1
+        if self.step_count % cfg.steps_per_sample == 0:
+            self._record_sample()
+
+    # ------------------------------------------------------------------------------------------
+    # decision layer: leaders, stop points, junction access, pedestrians stepping out, arrivals
+    def _decide(self) -> None:
+        self._veh_sig, self._ped_sig = self.signals.state(self.time)
+        self._ped_sig_ext[:-1] = self._ped_sig
+        occupied = self._pedestrians_decide()
+        self._occupied = occupied
+        self._vehicles_decide(occupied)
+        self._arrivals()
+        if self.P:
+            self._ped_control(self._decide_dt)
+
+    def _pedestrians_decide(self) -> np.ndarray:
+        """Which pedestrians walk, and which crossings they occupy (bool [C + 1]; the last entry
+        stands for "no crossing")."""
+        V = self.V
+        act = self.active[V:]
+        s = self.s[V:]
+        c = self._pc
+        phase = self.ped_phase
+        walk = act.copy()
+        at_kerb = (phase == 0) & (s >= self._pc_kerb)  # phase 0 only for live pedestrians
+        sig = self._ped_sig_ext[self._pc_sigarm]  # PED_NONE for unmarked crossings
+        if at_kerb.any():
+            self.ped_hesitate[at_kerb] -= self._decide_dt
+            unsafe = self._crossing_unsafe()
+            ok = (sig == PED_WALK) | (sig == 0)
+            go = at_kerb & ok & (self.ped_hesitate <= 0) & ~unsafe[c]
+            phase[go] = 1
+            walk &= ~(at_kerb & ~go)
+        on = phase == 1
+        done = on & (s > self._pc_s1)
+        phase[done] = 2
+        on &= ~done
+        speed = np.where(walk, self.ped_v_des, 0.0)
+        if on.any():  # hurry once the walk signal has ended
+            speed = np.where(on & (sig != PED_WALK) & (sig != 0), 1.3 * speed, speed)
+            occupied = np.bincount(c[on], minlength=self._n_cross + 1) > 0
+        else:
+            occupied = self._no_cross
+        self._ped_walk_speed[:] = speed
+        # until allowed onto its crossing a pedestrian goes no further than the kerb
+        self._ped_s_hold = np.where(phase == 0, np.maximum(s, self._pc_kerb), np.inf)
+        return occupied
+
+    def _crossing_unsafe(self) -> np.ndarray:
+        """Crossings that some vehicle could not stop for (or is on): bool [C + 1]."""
+        V = self.V
+        half = self.length[:V] * 0.5
+        v = self.speed[:V]
+        # look one decision period ahead: the vehicle keeps moving until the next decision
+        reach = (self.s[:V] + half) + (v * v * (0.5 / PED_SAFE_DECEL) + v * (1.0 + self._decide_dt))
+        bad = (self._vc_s0 < reach[:, None]) & (self._vc_s1 > (self.s[:V] - half)[:, None])
+        if not bad.any():
+            return self._no_cross
+        return np.bincount(self._vc_id[bad], minlength=self._n_cross + 1) > 0
+
+    def _vehicles_decide(self, occupied: np.ndarray) -> None:
+        V = self.V
+        act = self.active[:V]
+        s = self.s[:V]
+        v = self.speed[:V]
+        half = self.length[:V] * 0.5
+        front = s + half
+        # leaders: vehicles whose box overlaps a stretch of lane this vehicle shares with them
+        # (lo/hi are widened by the other's half-length; -inf/+inf rule out inactive slots)
+        pair = self._pair_vv
+        sj = s[None, :] - pair[..., 2]
+        rel = (sj >= pair[..., 0]) & (sj <= pair[..., 1]) & (sj > s[:, None])
+        gap = np.where(rel, sj, np.inf)
+        lead = np.argmin(gap, axis=1)
+        ar = self._arange_v
+        has = gap[ar, lead] < np.inf
+        self._lead[:] = np.where(has, lead, ar)
+        self._lead_c[:] = np.where(has, pair[ar, lead, 2] + half[lead] + half, -np.inf)
+        # stop points: occupied crossings ahead, and the stop line until the junction is granted
+        cs0 = self._vc_s0
+        blocked = occupied[self._vc_id] & (cs0 > (front - 0.2)[:, None])
+        stop_front = np.where(blocked, cs0, np.inf).min(axis=1) - 1.0
+        to_line = self._v_stopline - front
+        self._junction_access(act, s, v, half, to_line)
+        hold = ~self.committed & (to_line > -0.5)
+        stop_front = np.minimum(stop_front, np.where(hold, self._v_stopline, np.inf))
+        # in centre coordinates, aiming to halt 0.5 m short (IDM keeps s0 from an obstacle)
+        self._stop_c[:] = np.where(act & ~self.external, stop_front - half + self.s0 - 0.5, np.inf)
+
+    def _junction_access(self, act, s, v, half, to_line) -> None:
+        dt = self._decide_dt
+        free = act & ~self.committed & ~self.external
+        near = free & (to_line < 15.0)
+        if not near.any() and not self._n_external:
+            return
+        self.stopped_at_line |= near & (to_line < 3.0) & (v < 0.5)
+        self.wait_s += dt * (near & (v < 1.0))
+        # look ahead by one decision period so a vehicle is never granted too late to use it
+        decide = near & (to_line < v * v / (2.0 * self.b_comf) + 8.0 + v * dt)
+        # external vehicles take the junction when their front passes the stop line
+        if self._n_external:
+            self.committed |= act & self.external & (to_line < 0.0)
+        if not decide.any():
+            return
+        if self._signalized:
+            sig = self._veh_sig[self._v_arm]
+            can_stop = to_line > v * v / (2.0 * self.b_comf) - 0.5
+            allowed = (sig == VEH_GREEN) | ((sig == VEH_YELLOW) & ~can_stop)
+        else:
+            allowed = self._v_major | self.stopped_at_line
+        cand = decide & allowed
+        if not cand.any():
+            return
+        conf = self._conf_vv  # only live slots conflict
+        zone = self._zone_vv  # zone of j (column) with respect to i (row), on j's route
+        rear_j = (s - half)[None, :]
+        busy = conf & self.committed[None, :] & (rear_j < zone[..., 1])
+        block = busy.any(axis=1)
+        if not self._signalized:
+            rank = self._v_rank
+            front_j = (s + half)[None, :]
+            t_zone = (zone[..., 0] - front_j) / np.maximum(v, 0.5)[None, :]
+            coming = conf & ~self.committed[None, :] & (rank[None, :] > rank[:, None]) & (t_zone > -1.0) & (
+                t_zone < self.gap_accept[:, None])
+            block |= coming.any(axis=1)
+            key = rank * 1e6 + self.wait_s * 10.0 - self._arange_v * 1e-3
+        else:
+            key = self.wait_s * 10.0 - self._arange_v * 1e-3
+        cand &= ~block
+        if cand.any():
+            rival = conf & cand[None, :] & (key[None, :] > key[:, None])
+            grant = cand & ~rival.any(axis=1)
+            self.committed |= grant
+
+    # ------------------------------------------------------------------------------------------
+    # control layer: every physics step, a fixed short sequence of array operations
+    def _control(self, dt: float) -> None:
+        """Commands for the next control period ``dt``: IDM and steering for every vehicle slot.
+
+        Free slots have zero gains and speed, so they get zero commands without masking.
+        """
+        V = self.V
+        t = self._tab
+        v = self.speed[:V]
+        # progress: project the new pose on the route near where the last command took it
+        s_old = self.s[:V]
+        elapsed = self.time - self._progress_time
+        self._progress_time = self.time
+        idx = ((s_old + v * elapsed) * t.inv_ds + 0.5).astype(np.intp)  # s stays within the table
+        flat = idx + self._base
+        d = self.pos[:V] - t.xy.take(flat, axis=0)
+        c, sn = t.cos.take(flat), t.sin.take(flat)
+        dx, dy = d[:, 0], d[:, 1]
+        s = np.where(self.active[:V], idx * t.ds + dx * c + dy * sn, s_old)
+        self.s[:V] = s
+        self.lat_err = (dy * c - dx * sn) * self._veh_act_f
+        # IDM towards the nearer of the leader and the stop point
+        g_lead = s.take(self._lead) - s - self._lead_c
+        g_stop = self._stop_c - s
+        use_stop = g_stop < g_lead
+        gap = np.minimum(g_lead, g_stop)
+        dv = v - np.where(use_stop, 0.0, v.take(self._lead))
+        s_star = self.s0 + np.maximum(0.0, v * (self.headway + dv * self._idm_c))
+        inter = s_star / np.maximum(gap, 0.1)
+        v0 = np.minimum(self.v_des, t.vcurve.take(flat) * self._sqrt_lat)
+        r = v / v0
+        r *= r
+        acc = self.a_max * (1.0 - r * r - inter * inter)
+        acc = np.minimum(np.maximum(acc, -B_MAX), self.a_max)
+        if self._n_external:
+            acc = np.where(self.external, self.ext_accel, acc)
+        v_new = np.maximum(v + acc * dt, 0.0)
+        self.accel[:V] = (v_new - v) * (1.0 / dt)
+        # steering: curvature feed-forward plus heading and cross-track feedback
+        psi = self.heading[:V] - t.heading.take(flat)
+        psi = (psi + math.pi) % (2 * math.pi) - math.pi
+        w = v * t.kappa_ff.take(flat) - self._k_head * psi - self.lat_err / np.maximum(v, 1.0)
+        w_lim = v_new * self._steer_c
+        w = np.minimum(np.maximum(w, -w_lim), w_lim)
+        if self._n_external:
+            steer = np.clip(self.ext_steer, -STEER_MAX, STEER_MAX)
+            w = np.where(self.external, v_new * np.tan(steer) * self._steer_c / math.tan(STEER_MAX), w)
+        self.speed[:V] = v_new
+        self.yaw_rate[:V] = w
+        rec = self._vel_rec
+        h_mid = self.heading[:V] + (0.5 * dt) * w
+        np.multiply(v_new, np.cos(h_mid), out=rec[:V, 0])
+        np.multiply(v_new, np.sin(h_mid), out=rec[:V, 1])
+        rec[:V, 2] = w
+
+    def _ped_control(self, dt: float) -> None:
+        """Pedestrian velocities for the next decision period ``dt``: straight to the point of their
+        path they reach by then (paths are smooth, so the chord stays within centimetres of them)."""
+        V = self.V
+        pt = self._ptab
+        v = self._ped_walk_speed
+        s_new = np.minimum(self.s[V:] + v * dt, self._ped_s_hold)
+        k = np.minimum((s_new * pt.inv_ds + 0.5).astype(np.intp), pt.S - 1) + self._ped_base
+        target = pt.xy.take(k, axis=0) + self.ped_offset[:, None] * pt.normal.take(k, axis=0)
+        vel = (target - self.pos[V:]) * (1.0 / dt)
+        vel *= self._ped_act_f[:, None]
+        rec = self._vel_rec
+        rec[V:, 0:2] = vel
+        w = pt.heading.take(k) - self.heading[V:]
+        w = ((w + math.pi) % (2 * math.pi) - math.pi) * (1.0 / dt) * self._ped_act_f
+        rec[V:, 2] = w
+        self.speed[V:] = np.hypot(vel[:, 0], vel[:, 1])
+        self.yaw_rate[V:] = w
+        self.s[V:] = s_new  # where the pedestrian will be at the end of the period
+
+    # ------------------------------------------------------------------------------------------
+    # histories
+    def _record_sample(self) -> None:
+        H = self.hist_xy.shape[0]
+        self.hist_ptr = k = (self.hist_ptr + 1) % H
+        self.hist_xy[k] = self.pos
+        self.hist_heading[k] = self.heading
+        st = self.hist_state[k]
+        st[:, 0], st[:, 1], st[:, 2] = self.speed, self.accel, self.yaw_rate
+        self.hist_id[k] = np.where(self.active, self.agent_id, -1)
+        self.hist_time[k] = self.time
+        self.samples += 1
+
+    def _hist_order(self) -> np.ndarray:
+        """Ring-buffer indices from oldest to newest sample."""
+        H = self.hist_xy.shape[0]
+        return (self.hist_ptr + 1 + np.arange(H)) % H
+
+    def history_world(self) -> dict[str, np.ndarray]:
+        """All slots' histories in the world frame, oldest first: ``xy`` [T, A, 2], ``heading``
+        [T, A], ``state`` [T, A, 3] (v, a, yaw_rate), ``valid`` [T, A] (the slot held its current
+        agent at that sample), ``time`` [T]."""
+        o = self._hist_order()
+        valid = (self.hist_id[o] == self.agent_id[None, :]) & self.active[None, :]
+        return {"xy": self.hist_xy[o], "heading": self.hist_heading[o], "state": self.hist_state[o],
+                "valid": valid, "time": self.hist_time[o]}
+
+    def target_pose(self, slot: int) -> tuple[np.ndarray, float]:
+        """Pose of ``slot`` at the latest 2 Hz sample: the origin of its target frame."""
+        self._check_slot(slot)
+        k = self.hist_ptr
+        if self.hist_id[k, slot] != self.agent_id[slot]:
+            raise ValueError(f"slot {slot} has no sample yet at the latest sample time")
+        return self.hist_xy[k, slot].copy(), float(self.hist_heading[k, slot])
+
+    def _check_slot(self, slot: int) -> None:
+        if not (0 <= slot < self.A) or not self.active[slot]:
+            raise ValueError(f"slot {slot} is not an active agent")
+        if self.hist_ptr < 0:
+            raise ValueError("no history sample has been recorded yet")
+
+    def agent_histories(self, slot: int, *, extents: tuple[float, float, float] | None = None,
+                        max_agents: int | None = None) -> dict[str, np.ndarray]:
+        """Histories of a target and of every agent in its interaction space, in its frame.
+
+        Returns ``target`` [T, 5] and ``target_valid`` [T]; ``neighbours`` [N, T, 5],
+        ``neighbour_valid`` [N, T], ``neighbour_cls`` [N], ``neighbour_id`` [N] and
+        ``neighbour_slot`` [N], nearest first. The state is (x, y, v, a, yaw_rate), oldest sample
+        first, the last one being the prediction time. ``extents`` = (ahead, behind, side) in m
+        (default: the raster's); an agent is in the interaction space if its position at the
+        prediction time is.
+        """
+        origin, heading = self.target_pose(slot)
+        rc = self.config.raster
+        ahead, behind, side = extents if extents is not None else (rc.ahead_m, rc.behind_m, rc.side_m)
+        h = self.history_world()
+        xy_t = world_to_target(h["xy"], origin, heading)  # [T, A, 2]
+        state = np.concatenate((xy_t, h["state"]), axis=-1).astype(np.float32)
+        valid = h["valid"]
+        cur = xy_t[-1]
+        inside = valid[-1] & (np.abs(cur[:, 0]) <= side) & (cur[:, 1] <= ahead) & (cur[:, 1] >= -behind)
+        inside[slot] = False
+        idx = np.flatnonzero(inside)
+        idx = idx[np.argsort(np.hypot(cur[idx, 0], cur[idx, 1]), kind="stable")]
+        if max_agents is not None:
+            idx = idx[:max_agents]
+        st = np.where(valid[..., None], state, 0.0).astype(np.float32)
+        return {
+            "target": st[:, slot],
+            "target_valid": valid[:, slot].copy(),
+            "neighbours": st[:, idx].transpose(1, 0, 2).copy(),
+            "neighbour_valid": valid[:, idx].T.copy(),
+            "neighbour_cls": self.cls[idx].copy(),
+            "neighbour_id": self.agent_id[idx].copy(),
+            "neighbour_slot": idx,
+            "origin": origin,
+            "heading": heading,
+        }
+
+    # ------------------------------------------------------------------------------------------
+    # rasters
+    @property
+    def rasterizer(self):
+        if self._raster is None:
+            from .raster import Rasterizer
+
+            self._raster = Rasterizer(self.layout, self.config.raster)
+        return self._raster
+
+    def raster(self, slot: int, out: np.ndarray | None = None) -> np.ndarray:
+        """BEV raster [C, H, W] uint8 of ``slot``'s interaction space at the latest sample."""
+        origin, heading = self.target_pose(slot)
+        r = self.rasterizer
+        r.set_signals(self._sig_at_sample()[0], self._sig_at_sample()[1])
+        h = self.history_world()
+        return r.render(origin, heading, h["xy"], h["heading"], h["valid"], self.length, self.width, self.cls,
+                        target=slot, out=out)
+
+    def _sig_at_sample(self):
+        t = self.hist_time[self.hist_ptr] - 1e-9
+        return self.signals.state(max(t, 0.0))
+
+    # ------------------------------------------------------------------------------------------
+    # introspection
+    @property
+    def vehicle_slots(self) -> np.ndarray:
+        return np.flatnonzero(self.active[: self.V])
+
+    @property
+    def pedestrian_slots(self) -> np.ndarray:
+        return self.V + np.flatnonzero(self.active[self.V:])
+
+    def state_arrays(self) -> dict[str, np.ndarray]:
+        """Copies of the flat state arrays (for determinism checks and logging)."""
+        return {"pos": self.pos.copy(), "heading": self.heading.copy(), "speed": self.speed.copy(),
+                "accel": self.accel.copy(), "yaw_rate": self.yaw_rate.copy(), "active": self.active.copy(),
+                "cls": self.cls.copy(), "agent_id": self.agent_id.copy(), "s": self.s.copy()}

@@ -1,0 +1,79 @@
+"""The ``jam`` command line."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+__all__ = ["main"]
+
+
+def _simulate(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from envs import World, WorldConfig
+    from envs.render import FrameRenderer
+
+    from .media import write_png, write_video
+
+    overrides = json.loads(args.config) if args.config else {}
+    if not isinstance(overrides, dict):
+        raise SystemExit("--config must be a JSON object of WorldConfig fields")
+    if args.random_layout:
+        overrides["random_layout"] = True
+    cfg = WorldConfig.from_dict(overrides)
+    world = World(cfg, seed=args.seed)
+    renderer = FrameRenderer(world, meters_per_pixel=args.meters_per_pixel)
+    steps_per_frame = max(1, int(round(1.0 / (args.fps * cfg.dt))))
+    n_frames = int(round(args.seconds * args.fps))
+
+    def frames():
+        for _ in tqdm(range(n_frames), desc="simulate", unit="frame", disable=args.quiet):
+            world.step(steps_per_frame)
+            yield renderer.render()
+
+    if args.out:
+        n = write_video(args.out, frames(), fps=args.fps)
+        print(f"wrote {args.out} ({n} frames, {n * steps_per_frame * cfg.dt:.1f} simulated s)")
+    else:
+        for _ in frames():
+            pass
+    if args.picture:
+        write_png(args.picture, renderer.render())
+        print(f"wrote {args.picture}")
+    L = world.layout.config
+    print(f"layout: {L.num_arms} arms at {[round(a) for a in L.arm_angles_deg]} deg, lanes {L.lanes}, "
+          f"{'signalized' if L.signalized else 'priority rules'}; agents spawned: {world._next_id}, "
+          f"contacts: {len(world.contacts)}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="jam", description="intersection-jam: simulator and MHA-JAM predictor")
+    sub = p.add_subparsers(dest="command", required=True)
+    s = sub.add_parser("simulate", help="simulate an episode and record a top-down video and/or picture")
+    s.add_argument("--out", help="video file (.mp4 or .gif)")
+    s.add_argument("--picture", help="PNG of the last frame")
+    s.add_argument("--seconds", type=float, default=30.0, help="simulated seconds after warm-up")
+    s.add_argument("--fps", type=float, default=10.0)
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--random-layout", action="store_true", help="draw the junction layout from the seed")
+    s.add_argument("--meters-per-pixel", type=float, default=0.25)
+    s.add_argument("--config", help='JSON object of WorldConfig fields, e.g. \'{"traffic": {"max_vehicles": 30}}\'')
+    s.add_argument("--quiet", action="store_true")
+    s.set_defaults(func=_simulate)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except ValueError as e:  # configuration errors: one clear line, no traceback
+        print(f"jam {args.command}: error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -163,8 +163,9 @@ class LayoutConfig(ConfigBase):
         gaps = [(srt[(i + 1) % len(srt)] - srt[i]) % 360.0 for i in range(len(srt))]
         if len(srt) > 1 and min(gaps) < 60.0 - 1e-9:
             _fail(cn, "arm_angles_deg", f"adjacent arms must be >= 60 degrees apart, got {srt}")
-        if max(gaps) > 200.0:
-            _fail(cn, "arm_angles_deg", f"no gap between adjacent arms may exceed 200 degrees, got {srt}")
+        if max(gaps) > 190.0:
+            # a wider gap makes the near-straight movement across it bulge over the corner sidewalk
+            _fail(cn, "arm_angles_deg", f"no gap between adjacent arms may exceed 190 degrees, got {srt}")
         object.__setattr__(self, "arm_angles_deg", tuple(srt))
         lanes = self.lanes_per_direction
         if isinstance(lanes, (list, tuple)):

@@ -31,6 +31,9 @@ PED_DS = 0.25
 EXTENSION_M = 40.0  # straight run past a path's end, so look-ahead never falls off the table
 JAYWALK_FRACTIONS = (0.45, 0.75)
 MAX_VEHICLE_LENGTH_M = max(c[1] for c in VEHICLE_CLASSES)
+#: roads and sidewalks are drawn this far past the arm ends, so a vehicle that is leaving (it
+#: disappears once its rear passes the end) is on road over its whole length
+ROAD_OVERRUN_M = MAX_VEHICLE_LENGTH_M + 1.5
 #: sharpest connector curve: the longest vehicle (wheelbase 0.6 l, steering <= 0.6 rad) turns on a
 #: radius of 7.5 m; connectors are kept at >= 9 m so the tracking controller has authority left
 MAX_CONNECTOR_KAPPA = 1.0 / 9.0
@@ -243,6 +246,16 @@ class Layout:
         self.connectors = connectors
         self._connector_kappa = kappas
 
+    @staticmethod
+    def _sweep(conn: np.ndarray, kappa_max: float, lane_w: float) -> tuple[np.ndarray, float]:
+        """The band a connector needs as (centre polyline, width): a lane, widened on the outside
+        of the turn by the longest vehicle's off-tracking (its corners swing out, never in)."""
+        extra = float(off_tracking(kappa_max))
+        h = polyline_headings(conn)
+        turn = float(np.sign(wrap_angle(h[-1] - h[0])))  # +1 left turn: its outside is to the right
+        normal_left = np.stack((-np.sin(h), np.cos(h)), axis=1)
+        return conn - turn * (extra / 2) * normal_left, lane_w + extra
+
     def _build_vehicle_routes(self) -> None:
         cfg = self.config
         polylines, meta = [], []
@@ -253,13 +266,13 @@ class Layout:
         self.veh = PathTable.build(polylines, VEH_DS, smooth_kappa=5)
         connectors = self.connectors
         # drivable width of each connector: a lane plus the swept path of the longest vehicle
-        self.connector_width_m = [float(cfg.lane_width_m + 2 * off_tracking(k)) for k in self._connector_kappa]
+        self.connector_sweeps = [self._sweep(c, k, cfg.lane_width_m) for c, k in
+                                 zip(self.connectors, self._connector_kappa, strict=True)]
         del connectors
         m = np.asarray(meta)
         self.route_entry_arm, self.route_exit_arm = m[:, 0], m[:, 1]
         self.route_entry_lane, self.route_exit_lane, self.route_turn = m[:, 2], m[:, 3], m[:, 4]
         ds = self.veh.ds
-        lw = cfg.lane_width_m
         P = len(meta)
         self.route_s_mouth_in = np.array([self.arms[a].r_end - self.arms[a].r0 for a in self.route_entry_arm])
         self.route_s_mouth_out = np.array(
@@ -293,7 +306,6 @@ class Layout:
         for idx in range(v.shape[1] - 2, -1, -1):
             v[:, idx] = np.minimum(v[:, idx], np.sqrt(v[:, idx + 1] ** 2 + 2 * brake * ds))
         self.route_vcurve_ref = v
-        del lw
 
     # ------------------------------------------------------------------------------------------
     def _build_pair_tables(self) -> None:
@@ -391,7 +403,7 @@ class Layout:
                 crossing_of.append(b.index), jay.append(False)
                 # jaywalkers: cross mid-block, walk back out
                 for f_i in range(len(JAYWALK_FRACTIONS)):
-                    c = k + 2 * a.index + f_i
+                    c = k + len(JAYWALK_FRACTIONS) * a.index + f_i
                     rj = self.cross_center[c]
                     paths.append([start, side_pt(a, rj, side), a.point(rj, side * (a.half_width + 0.4)),
                                   a.point(rj, -side * (a.half_width + 0.4)), side_pt(a, rj, -side),
@@ -442,7 +454,7 @@ class Layout:
 
     def arm_road_polygon(self, a: Arm) -> np.ndarray:
         W = a.half_width
-        r0, r1 = a.r0 - 0.5, a.r_end + 6
+        r0, r1 = a.r0 - 0.5, a.r_end + ROAD_OVERRUN_M
         return np.array([a.point(r0, -W), a.point(r1, -W), a.point(r1, W), a.point(r0, W)])
 
     def sidewalk_polygons(self) -> list[np.ndarray]:
@@ -452,8 +464,9 @@ class Layout:
         for a in self.arms:
             W = a.half_width
             for side in (1, -1):
-                polys.append(np.array([a.point(a.r0, side * W), a.point(a.r_end + 6, side * W),
-                                       a.point(a.r_end + 6, side * (W + sw)), a.point(a.r0, side * (W + sw))]))
+                r1 = a.r_end + ROAD_OVERRUN_M
+                polys.append(np.array([a.point(a.r0, side * W), a.point(r1, side * W),
+                                       a.point(r1, side * (W + sw)), a.point(a.r0, side * (W + sw))]))
             b = self.arms[(a.index + 1) % k]
             polys.append(np.array([a.point(a.r0, W), a.point(a.r0, W + sw),
                                    b.point(b.r0, -(b.half_width + sw)), b.point(b.r0, -b.half_width)]))
@@ -470,6 +483,8 @@ class Layout:
             for i in range(a.lanes):
                 for inbound in (True, False):
                     s, e = self._lane_line(a, i, inbound)
+                    d = (e - s) / np.linalg.norm(e - s) * ROAD_OVERRUN_M  # on to the end of the drawn road
+                    s, e = (s - d, e) if inbound else (s, e + d)
                     lines.append(np.linspace(s, e, 50))
         return lines + list(self.connectors)
 
@@ -485,11 +500,11 @@ def sample_layout(rng: np.random.Generator, signalized: bool | None = None) -> L
         if num_arms == 4:
             base = np.array([0.0, 90.0, 180.0, 270.0]) + rng.uniform(-20, 20, 4)
         else:
-            base = np.array([0.0, 180.0 + rng.uniform(-20, 20), 90.0 + rng.uniform(-35, 35)])
+            base = np.array([0.0, 180.0 + rng.uniform(-8, 8), 90.0 + rng.uniform(-35, 35)])
         base = (base + rng.uniform(0, 360)) % 360
         srt = np.sort(base)
         gaps = np.diff(np.append(srt, srt[0] + 360))
-        if gaps.min() >= 62 and gaps.max() <= 198:
+        if gaps.min() >= 62 and gaps.max() <= 188:
             break
     main = int(rng.integers(1, 4))
     lanes = tuple(int(min(3, max(1, main + rng.integers(-1, 1)))) for _ in range(num_arms))

@@ -9,6 +9,7 @@ from __future__ import annotations
 import numpy as np
 
 from .config import PEDESTRIAN
+from .layout import ROAD_OVERRUN_M
 
 __all__ = ["FrameRenderer"]
 
@@ -60,7 +61,7 @@ class FrameRenderer:
         lw = L.config.lane_width_m
         road = [self.px(L.junction_polygon())] + [self.px(L.arm_road_polygon(a)) for a in L.arms]
         cv2.fillPoly(img, road, ROAD, cv2.LINE_AA, 4)
-        for c, width in zip(L.connectors, L.connector_width_m, strict=True):
+        for c, width in L.connector_sweeps:
             cv2.polylines(img, [self.px(c)], False, ROAD, max(1, int(round(width / self.mpp))), cv2.LINE_AA, 4)
         # crosswalk stripes
         for c in np.flatnonzero(L.cross_drawn):
@@ -74,12 +75,13 @@ class FrameRenderer:
         cw = L.config.crosswalk_width_m
         for a in L.arms:
             r_start = a.r0 + cw + 0.5
-            cv2.polylines(img, [self.px(np.array([a.point(r_start, 0), a.point(a.r_end + 6, 0)]))], False,
+            r_stop = a.r_end + ROAD_OVERRUN_M
+            cv2.polylines(img, [self.px(np.array([a.point(r_start, 0), a.point(r_stop, 0)]))], False,
                           CENTRE_MARK, w1, cv2.LINE_AA, 4)
             for k in range(1, a.lanes):
                 for side in (1, -1):
-                    for r in np.arange(r_start, a.r_end + 6, 6.0):
-                        seg = np.array([a.point(r, side * k * lw), a.point(min(r + 3, a.r_end + 6), side * k * lw)])
+                    for r in np.arange(r_start, r_stop, 6.0):
+                        seg = np.array([a.point(r, side * k * lw), a.point(min(r + 3, r_stop), side * k * lw)])
                         cv2.polylines(img, [self.px(seg)], False, LANE_MARK, w1, cv2.LINE_AA, 4)
         return img
 

@@ -61,6 +61,8 @@ class _FlatTable:
         self.heading = table.heading.reshape(-1).copy()
         self.cos, self.sin = np.cos(self.heading), np.sin(self.heading)
         self.normal = np.stack((-self.sin, self.cos), axis=1)
+        self.x, self.y = self.xy[:, 0].copy(), self.xy[:, 1].copy()
+        self.nx, self.ny = -self.sin, self.cos
         self.kappa = table.kappa.reshape(-1).copy()
         # curvature averaged over the next ~2 m: the steering feed-forward looks a little ahead
         n = max(1, int(round(2.0 / table.ds)))
@@ -127,6 +129,7 @@ class World:
         self.stopped_at_line = np.zeros(V, bool)
         self.wait_s = np.zeros(V, f)
         self.external = np.zeros(V, bool)  # controlled from outside (a learning agent)
+        self.ext_auto_steer = np.zeros(V, bool)  # external acceleration, scripted path-tracking steering
         self.ext_accel = np.zeros(V, f)
         self.ext_steer = np.zeros(V, f)
         self.lat_err = np.zeros(V, f)
@@ -153,11 +156,15 @@ class World:
         self._veh_act_f = np.zeros(V, f)
         self._s_end = np.full(A, np.inf)
         # slot-pair tables, refreshed for a slot when it spawns (routes change only then)
-        self._pair_vv = np.zeros((V, V, 3))
-        self._pair_vv[..., 0], self._pair_vv[..., 1] = np.nan, np.nan
-        self._zone_vv = np.full((V, V, 2), np.nan)  # [i, j]: zone on j's route with respect to i's
+        # (separate contiguous [V, V] arrays: strided views of a [V, V, k] array are slower to use)
+        self._lo_vv = np.full((V, V), np.inf)  # i may follow j if s_j - off <= hi and >= lo
+        self._hi_vv = np.full((V, V), -np.inf)
+        self._off_vv = np.zeros((V, V))
+        self._zin_vv = np.full((V, V), np.nan)  # [i, j]: zone on j's route with respect to i's
+        self._zout_vv = np.full((V, V), np.nan)
         self._conf_vv = np.zeros((V, V), bool)
         self._n_external = 0
+        self._force_control = False
         self._any_contact = False
         self._arange_v = np.arange(V)
         # physics records
@@ -198,6 +205,40 @@ class World:
         ids = pb.Buffer()
         pb.get_space_bodies(self.space, pb.BodyFields.BODY_ID, ids)
         assert list(np.frombuffer(ids.int_buf(), dtype=np.uintp)) == [b.id for b in self.bodies]
+
+    # pickling (vector-env workers, checkpoints): the pymunk space is rebuilt from the arrays
+    _UNPICKLED = ("space", "bodies", "shapes", "_vel_buf", "_pose_buf", "_raster", "_layout_cache", "_hist_cache",
+                  "_hist_key")
+
+    def __getstate__(self) -> dict[str, Any]:
+        return {k: v for k, v in self.__dict__.items() if k not in self._UNPICKLED}
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self._raster = None
+        self._layout_cache = {self.layout.config: self.layout}
+        self._hist_key = None
+        shape_class = self._shape_class.copy()
+        self._build_space()
+        for i in range(self.A):
+            b = self.bodies[i]
+            if i < self.V and shape_class[i] != 0:
+                self._reshape(i, int(shape_class[i]))
+            b.position = (float(self.pos[i, 0]), float(self.pos[i, 1]))
+            b.angle = float(self.heading[i])
+            b.velocity = (float(self._vel_rec[i, 0]), float(self._vel_rec[i, 1]))
+            b.angular_velocity = float(self._vel_rec[i, 2])
+
+    def _reshape(self, i: int, cls: int) -> None:
+        """Give vehicle slot ``i`` the box of class ``cls``."""
+        length, width = VEHICLE_CLASSES[cls][1:3]
+        self.space.remove(self.shapes[i])
+        sh = pymunk.Poly.create_box(self.bodies[i], (length, width))
+        sh.collision_type = COLL_VEHICLE
+        sh.slot = i
+        self.space.add(sh)
+        self.shapes[i] = sh
+        self._shape_class[i] = cls
 
     def _on_contact(self, arbiter, space, data) -> None:
         a, b = arbiter.shapes
@@ -257,6 +298,7 @@ class World:
         self.hist_time = np.full(H, -np.inf)
         self.hist_ptr = -1
         self.samples = 0
+        self._hist_key = None
         self._veh_sig, self._ped_sig = self.signals.state(self.time)
         n_warm = int(round(cfg.traffic.warmup_s / cfg.dt))
         n_warm -= n_warm % cfg.steps_per_sample
@@ -330,7 +372,7 @@ class World:
             stale = self._lead == i
             self._lead[stale] = np.flatnonzero(stale)
             self._lead_c[stale] = -np.inf
-            self._pair_vv[:, i, 0] = np.inf
+            self._lo_vv[:, i] = np.inf
             self._conf_vv[:, i] = False
             self._conf_vv[i, :] = False
             self._vc_s0[i] = np.inf
@@ -339,6 +381,7 @@ class World:
             self.committed[i] = False
             if self.external[i]:
                 self.external[i] = False
+                self.ext_auto_steer[i] = False
                 self._n_external -= 1
         else:
             self._ped_walk_speed[i - V] = 0.0
@@ -376,9 +419,13 @@ class World:
         self.spawn_vehicle(route, cls=c, style=style, speed_noise=noise)
 
     def spawn_vehicle(self, route: int, cls: int = 0, style: int = 1, speed_noise: float = 0.0,
-                      s: float | None = None, speed: float | None = None, external: bool = False) -> int:
-        """Place a vehicle on ``route`` (at its start by default). Returns the slot, or -1 if the
-        lane entry is occupied or every vehicle slot is in use."""
+                      s: float | None = None, speed: float | None = None, external: bool = False,
+                      auto_steer: bool = False) -> int:
+        """Place a vehicle on ``route`` (centre at arc length ``s``; default: the lane entry).
+
+        ``external`` vehicles take their commands from :meth:`command` (a learning agent); with
+        ``auto_steer`` only the acceleration is external and the path-tracking controller steers.
+        Returns the slot, or -1 if the spot is occupied or every vehicle slot is in use."""
         L = self.layout
         length, width = VEHICLE_CLASSES[cls][1:3]
         s_c = length / 2 if s is None else float(s)
@@ -430,6 +477,7 @@ class World:
         self.stopped_at_line[i] = False
         self.wait_s[i] = 0.0
         self.external[i] = external
+        self.ext_auto_steer[i] = external and auto_steer
         self._n_external += int(external)
         self.ext_accel[i] = self.ext_steer[i] = 0.0
         self._set_agent(i, route, s_c, max(0.0, v_init), cls, length, width)
@@ -445,15 +493,23 @@ class World:
         self._veh_act_f[i] = 1.0
         self._s_end[i] = L.veh.length[route] + length / 2
         if self._shape_class[i] != cls:
-            old = self.shapes[i]
-            self.space.remove(old)
-            sh = pymunk.Poly.create_box(self.bodies[i], (length, width))
-            sh.collision_type = COLL_VEHICLE
-            sh.slot = i
-            self.space.add(sh)
-            self.shapes[i] = sh
-            self._shape_class[i] = cls
+            self._reshape(i, cls)
         return i
+
+    def command(self, slot: int, accel: float, steer: float = 0.0) -> None:
+        """Set an external vehicle's acceleration (m/s^2) and steering angle (rad, clipped to
+        +-0.6); applied from the next physics step on."""
+        if not (0 <= slot < self.V) or not self.external[slot] or not self.active[slot]:
+            raise ValueError(f"slot {slot} is not an active external vehicle")
+        self.ext_accel[slot] = accel
+        self.ext_steer[slot] = steer
+        self._force_control = True
+
+    def remove(self, slot: int) -> None:
+        """Take an agent out of the world (its slot becomes free)."""
+        if not (0 <= slot < self.A) or not self.active[slot]:
+            raise ValueError(f"slot {slot} is not an active agent")
+        self._despawn(int(slot))
 
     def _refresh_pairs(self, i: int, route: int) -> None:
         """Slot-pair and per-slot route tables for a vehicle that just took slot ``i``."""
@@ -461,18 +517,18 @@ class World:
         p = self.path[:V]
         act = self.active[:V]
         half = self.length[:V] * 0.5
-        row = self._pair[route, p].copy()  # i follows j
-        row[:, 0] -= half
-        row[:, 1] += half
-        row[~act, 0] = np.inf
-        col = self._pair[p, route].copy()  # j follows i
-        col[:, 0] -= half[i]
-        col[:, 1] += half[i]
-        self._pair_vv[i] = row
-        self._pair_vv[:, i] = col
-        self._pair_vv[i, i, 0] = np.inf
-        self._zone_vv[i] = self._zone[p, route]
-        self._zone_vv[:, i] = self._zone[route, p]
+        row = self._pair[route, p]  # i follows j
+        col = self._pair[p, route]  # j follows i
+        self._lo_vv[i] = np.where(act, row[:, 0] - half, np.inf)
+        self._hi_vv[i] = row[:, 1] + half
+        self._off_vv[i] = row[:, 2]
+        self._lo_vv[:, i] = col[:, 0] - half[i]
+        self._hi_vv[:, i] = col[:, 1] + half[i]
+        self._off_vv[:, i] = col[:, 2]
+        self._lo_vv[i, i] = np.inf
+        zr, zc = self._zone[p, route], self._zone[route, p]
+        self._zin_vv[i], self._zout_vv[i] = zr[:, 0], zr[:, 1]
+        self._zin_vv[:, i], self._zout_vv[:, i] = zc[:, 0], zc[:, 1]
         self._conf_vv[i] = L.conflict[route, p] & act
         self._conf_vv[:, i] = L.conflict[p, route] & act
         self._conf_vv[i, i] = False
@@ -553,10 +609,13 @@ class World:
     def _step_once(self) -> None:
         cfg = self.config
         k = self.step_count
-        if k % self._control_every == 0:
+        phase = k % self._control_every
+        if phase == 0 or self._force_control:
             if k % self._decide_every == 0:
                 self._decide()
-            self._control(self._control_dt)
+            # a new external command applies at once, until the next regular control tick
+            self._control((self._control_every - phase) * cfg.dt)
+            self._force_control = False
             # arc lengths only change here: agents past their path's end leave
             done = self.s > self._s_end
             if done.any():
@@ -644,15 +703,14 @@ class World:
         front = s + half
         # leaders: vehicles whose box overlaps a stretch of lane this vehicle shares with them
         # (lo/hi are widened by the other's half-length; -inf/+inf rule out inactive slots)
-        pair = self._pair_vv
-        sj = s[None, :] - pair[..., 2]
-        rel = (sj >= pair[..., 0]) & (sj <= pair[..., 1]) & (sj > s[:, None])
+        sj = s[None, :] - self._off_vv
+        rel = (sj >= self._lo_vv) & (sj <= self._hi_vv) & (sj > s[:, None])
         gap = np.where(rel, sj, np.inf)
         lead = np.argmin(gap, axis=1)
         ar = self._arange_v
         has = gap[ar, lead] < np.inf
         self._lead[:] = np.where(has, lead, ar)
-        self._lead_c[:] = np.where(has, pair[ar, lead, 2] + half[lead] + half, -np.inf)
+        self._lead_c[:] = np.where(has, self._off_vv[ar, lead] + half[lead] + half, -np.inf)
         # stop points: occupied crossings ahead, and the stop line until the junction is granted
         cs0 = self._vc_s0
         blocked = occupied[self._vc_id] & (cs0 > (front - 0.2)[:, None])
@@ -689,14 +747,14 @@ class World:
         if not cand.any():
             return
         conf = self._conf_vv  # only live slots conflict
-        zone = self._zone_vv  # zone of j (column) with respect to i (row), on j's route
+        # zones of j (column) with respect to i (row), on j's route
         rear_j = (s - half)[None, :]
-        busy = conf & self.committed[None, :] & (rear_j < zone[..., 1])
+        busy = conf & self.committed[None, :] & (rear_j < self._zout_vv)
         block = busy.any(axis=1)
         if not self._signalized:
             rank = self._v_rank
             front_j = (s + half)[None, :]
-            t_zone = (zone[..., 0] - front_j) / np.maximum(v, 0.5)[None, :]
+            t_zone = (self._zin_vv - front_j) / np.maximum(v, 0.5)[None, :]
             coming = conf & ~self.committed[None, :] & (rank[None, :] > rank[:, None]) & (t_zone > -1.0) & (
                 t_zone < self.gap_accept[:, None])
             block |= coming.any(axis=1)
@@ -756,7 +814,8 @@ class World:
         w = np.minimum(np.maximum(w, -w_lim), w_lim)
         if self._n_external:
             steer = np.clip(self.ext_steer, -STEER_MAX, STEER_MAX)
-            w = np.where(self.external, v_new * np.tan(steer) * self._steer_c / math.tan(STEER_MAX), w)
+            manual = self.external & ~self.ext_auto_steer
+            w = np.where(manual, v_new * np.tan(steer) * self._steer_c / math.tan(STEER_MAX), w)
         self.speed[:V] = v_new
         self.yaw_rate[:V] = w
         rec = self._vel_rec
@@ -772,16 +831,18 @@ class World:
         pt = self._ptab
         v = self._ped_walk_speed
         s_new = np.minimum(self.s[V:] + v * dt, self._ped_s_hold)
-        k = np.minimum((s_new * pt.inv_ds + 0.5).astype(np.intp), pt.S - 1) + self._ped_base
-        target = pt.xy.take(k, axis=0) + self.ped_offset[:, None] * pt.normal.take(k, axis=0)
-        vel = (target - self.pos[V:]) * (1.0 / dt)
-        vel *= self._ped_act_f[:, None]
+        k = (s_new * pt.inv_ds + 0.5).astype(np.intp) + self._ped_base  # s stays within the table
+        off = self.ped_offset
+        f = self._ped_act_f * (1.0 / dt)
         rec = self._vel_rec
-        rec[V:, 0:2] = vel
+        vx = (pt.x.take(k) + off * pt.nx.take(k) - self.pos[V:, 0]) * f
+        vy = (pt.y.take(k) + off * pt.ny.take(k) - self.pos[V:, 1]) * f
+        rec[V:, 0] = vx
+        rec[V:, 1] = vy
         w = pt.heading.take(k) - self.heading[V:]
-        w = ((w + math.pi) % (2 * math.pi) - math.pi) * (1.0 / dt) * self._ped_act_f
+        w = ((w + math.pi) % (2 * math.pi) - math.pi) * f
         rec[V:, 2] = w
-        self.speed[V:] = np.hypot(vel[:, 0], vel[:, 1])
+        self.speed[V:] = np.hypot(vx, vy)
         self.yaw_rate[V:] = w
         self.s[V:] = s_new  # where the pedestrian will be at the end of the period
 
@@ -806,11 +867,15 @@ class World:
     def history_world(self) -> dict[str, np.ndarray]:
         """All slots' histories in the world frame, oldest first: ``xy`` [T, A, 2], ``heading``
         [T, A], ``state`` [T, A, 3] (v, a, yaw_rate), ``valid`` [T, A] (the slot held its current
-        agent at that sample), ``time`` [T]."""
-        o = self._hist_order()
-        valid = (self.hist_id[o] == self.agent_id[None, :]) & self.active[None, :]
-        return {"xy": self.hist_xy[o], "heading": self.hist_heading[o], "state": self.hist_state[o],
-                "valid": valid, "time": self.hist_time[o]}
+        agent at that sample), ``time`` [T]. Computed once per sample (treat as read-only)."""
+        key = (self.samples, self.step_count)
+        if self._hist_key != key:
+            o = self._hist_order()
+            valid = (self.hist_id[o] == self.agent_id[None, :]) & self.active[None, :]
+            self._hist_cache = {"xy": self.hist_xy[o], "heading": self.hist_heading[o],
+                                "state": self.hist_state[o], "valid": valid, "time": self.hist_time[o]}
+            self._hist_key = key
+        return self._hist_cache
 
     def target_pose(self, slot: int) -> tuple[np.ndarray, float]:
         """Pose of ``slot`` at the latest 2 Hz sample: the origin of its target frame."""
@@ -878,10 +943,22 @@ class World:
         """BEV raster [C, H, W] uint8 of ``slot``'s interaction space at the latest sample."""
         origin, heading = self.target_pose(slot)
         r = self.rasterizer
-        r.set_signals(self._sig_at_sample()[0], self._sig_at_sample()[1])
+        r.set_signals(*self._sig_at_sample())
         h = self.history_world()
         return r.render(origin, heading, h["xy"], h["heading"], h["valid"], self.length, self.width, self.cls,
                         target=slot, out=out)
+
+    def footprint(self, slot: int) -> np.ndarray:
+        """World corners [4, 2] of an agent's box (front-left, front-right, rear-right, rear-left)."""
+        c, s = math.cos(self.heading[slot]), math.sin(self.heading[slot])
+        f = np.array([c, s]) * (self.length[slot] / 2)
+        r = np.array([s, -c]) * (self.width[slot] / 2)
+        p = self.pos[slot]
+        return np.stack((p + f - r, p + f + r, p - f + r, p - f - r))
+
+    def offroad_distance(self, slot: int) -> float:
+        """How far (m) the farthest corner of an agent's box lies outside the drivable area (0 if on it)."""
+        return float(self.rasterizer.distance_at(self.footprint(slot)).max())
 
     def _sig_at_sample(self):
         t = self.hist_time[self.hist_ptr] - 1e-9

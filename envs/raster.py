@@ -1,0 +1,631 @@
+"""Bird's-eye-view raster of a target agent's interaction space (channels-first uint8).
+
+The static layers of a layout are drawn once, in the world frame, into images at the raster's
+resolution covering ``layout.bounds``; every :meth:`Rasterizer.render` cuts the target's view out
+of them with one ``cv2.warpAffine`` per group of three layers and then draws the agents directly in
+the target frame.
+
+Raster frame (see :mod:`envs.geometry` for the target frame): row 0 is farthest ahead
+(``ahead_m``), column 0 is the target's left (``-side_m``). The centre of pixel (col ``c``, row
+``r``) is the target-frame point ``x = -side_m + (c + 0.5) * mpp``, ``y = ahead_m - (r + 0.5) * mpp``.
+World image pixel (``u``, ``v``) has its centre at ``(xmin + (u + 0.5) * mpp, ymax - (v + 0.5) * mpp)``
+(north up).
+
+Channels (:data:`CHANNELS`, all uint8):
+
+=====================  ====================================================================
+``drivable``           255 on the junction, the arm roads and the connectors (lane-wide sweeps)
+``lane_direction``     lane centrelines; code 1..254 = heading relative to the target, 0 = none.
+                       Relative heading = ``(code - 1) / 254 * 2 pi`` in [0, 2 pi), 0 = the
+                       target's direction (:func:`decode_lane_direction`). Step 2 pi / 254.
+``crosswalk``          255 on the drawn crosswalks
+``sidewalk``           255 on the sidewalks (never where drivable)
+``vehicle_signal``     each arm's stop line: red 255, yellow 170, green 85, none / unsignalized 0
+``pedestrian_signal``  each arm's crosswalk: walk 255, flashing 160, don't walk 64, none 0
+``target``             the target's box
+``vehicles``           the other vehicles' boxes (class < PEDESTRIAN)
+``pedestrians``        the other pedestrians' boxes (class == PEDESTRIAN)
+=====================  ====================================================================
+
+Agent boxes: with ``RasterConfig.fade_history`` history sample ``t`` of ``T`` (oldest first, the
+last is the current one) is drawn with intensity ``round(255 * (t + 1) / T)``, newer over older;
+without it only the current sample, at 255. Boxes are drawn half a pixel smaller per side than their
+size, because cv2 also fills the pixels their outline passes through (without the inset the mean
+drawn area is 1.1-1.4x too large at 0.5 m/px); every box still covers at least one pixel.
+
+Static polygon layers (road, crosswalks, sidewalks, signals) are drawn at a resolution of at most
+0.125 m and sampled at the pixel centres, so kerbs sit where the layout puts them to within 1/16 m
+and the distance to the road is accurate to ~0.1 m at 0.5 m/px.
+
+Performance (2-core development CPU, OpenCV 5.1; medians over 2000 renders of simulator scenes
+with 36 agents and T = 5, about 86 boxes in view, half of them standing still): 0.13-0.20 ms at
+0.5 m/px (the static part 0.05 ms of it) and 0.9-1.0 ms at 0.1 m/px; the spread is the machine's
+run-to-run noise. Thirty moving agents all in view (150 boxes) take ~0.25 ms and ~1.1 ms.
+
+* Static layers: two 3-channel interleaved warps de-interleaved with ``cv2.split`` straight into
+  ``out[c]`` beat six single-channel warps into ``out[c]`` (0.5 m/px: 0.026 vs 0.051 ms; 0.1 m/px:
+  0.40 vs 0.50 ms), and ``cv2.split`` beats a numpy transpose copy by ~2x. cv2 calls take their
+  arguments positionally: keyword parsing costs ~6 us a call.
+* Agents: cv2.fillPoly costs ~1 us a call plus ~0.5 us a polygon (its Python binding converts each
+  polygon), so about 45 us of the agents' ~80 us at 0.5 m/px go to it; the rest is ~40 numpy calls
+  of ~1 us each. A sample that the next one repeats exactly (an agent standing still) is skipped,
+  being drawn over anyway.
+* cv2.fillPoly fills by the even-odd rule: the overlap of two polygons of one call stays empty
+  (pedestrians overlap often, ~0.7 pairs per simulated step). Boxes whose bounding rectangles
+  overlap another box of their call are found with one vectorized band test (~20 us) and drawn by
+  themselves.
+* Threads: OpenCV's default (all cores) is left alone. It is neutral at 0.5 m/px and makes the
+  0.1 m/px warps ~1.8x faster; ``cv2.setNumThreads`` is process-global, so the rasterizer never
+  changes it.
+"""
+
+from __future__ import annotations
+
+import math
+import operator
+
+import cv2
+import numpy as np
+
+from .config import PEDESTRIAN, RasterConfig
+from .geometry import target_to_world, world_to_target
+from .layout import Layout
+
+__all__ = [
+    "CHANNELS",
+    "Rasterizer",
+    "decode_lane_direction",
+    "heading_code",
+    "VEHICLE_SIGNAL_VALUES",
+    "PEDESTRIAN_SIGNAL_VALUES",
+]
+
+CHANNELS = (
+    "drivable",
+    "lane_direction",
+    "crosswalk",
+    "sidewalk",
+    "vehicle_signal",
+    "pedestrian_signal",
+    "target",
+    "vehicles",
+    "pedestrians",
+)
+CH_DRIVABLE, CH_LANE, CH_CROSSWALK, CH_SIDEWALK, CH_VSIG, CH_PSIG, CH_TARGET, CH_VEHICLES, CH_PEDESTRIANS = range(9)
+
+#: Pixel value per vehicle signal state (0 none, 1 red, 2 yellow, 3 green).
+VEHICLE_SIGNAL_VALUES = (0, 255, 170, 85)
+#: Pixel value per pedestrian signal state (0 none, 1 don't walk, 2 flashing, 3 walk).
+PEDESTRIAN_SIGNAL_VALUES = (0, 64, 160, 255)
+
+SHIFT = 4  # fixed-point fraction bits of polygon coordinates (cv2 ``shift``)
+_ONE = 1 << SHIFT
+LANE_LINE_WIDTH_M = 0.6
+DISTANCE_RESOLUTION_M = 0.125  # the road and its distance transform are computed at least this fine
+STOP_LINE_WIDTH_M = 1.0
+_NCODES = 254
+_TWO_PI = 2.0 * math.pi
+_WARP_NEAREST = cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP
+_WARP_LINEAR = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
+# unrotated corner offsets of a box (complex col + i row, forward = -i): half width * _Q_W + half length * _Q_L
+_Q_W = np.array([-1, 1, 1, -1], np.complex128)
+_Q_L = np.array([-1j, -1j, 1j, 1j], np.complex128)
+# raster channel offset (from CH_TARGET) of each class: vehicles 1, pedestrians 2
+_CLASS_CHANNEL = np.array([1, 1, 1, 2], np.int64)
+_UNSIGNED = {1: np.uint8, 2: np.uint16, 4: np.uint32, 8: np.uint64}
+_BOX_INSET = 0.5 * _ONE  # boxes are drawn this much smaller per side, which makes their mean area right
+_GROUP_GAP = float(1 << 26)  # x offset between groups in the overlap test (fixed point; rasters are < 2^16)
+_OVERLAP_TOL = 0.25 * _ONE  # per box: rectangles overlapping by < 2 * this (0.5 px) fill correctly in one call
+
+
+def heading_code(heading) -> np.ndarray:
+    """World heading (rad) -> lane code 1..254: ``1 + round(((h mod 2 pi) / 2 pi) * 254) mod 254``."""
+    frac = np.mod(np.asarray(heading, dtype=np.float64), _TWO_PI) / _TWO_PI
+    return (1 + np.mod(np.rint(frac * _NCODES).astype(np.int64), _NCODES)).astype(np.uint8)
+
+
+def _heading_shift(heading: float) -> int:
+    """The code offset ``k`` of a target heading: ``round((h mod 2 pi) / 2 pi * 254) mod 254``."""
+    return int(round((heading % _TWO_PI) / _TWO_PI * _NCODES)) % _NCODES
+
+
+def decode_lane_direction(code_array) -> np.ndarray:
+    """Relative lane heading (rad, in [0, 2 pi)) of ``lane_direction`` codes; nan where the code is 0.
+
+    0 means the lane runs the target's way, pi against it; codes are ``1 + round(rel / 2 pi * 254)``.
+    """
+    c = np.asarray(code_array).astype(np.float64)
+    return np.where(c == 0, np.nan, (c - 1.0) * (_TWO_PI / _NCODES))
+
+
+def _fade_values(T: int) -> list[int]:
+    """Intensity of history sample t of T: round(255 (t + 1) / T)."""
+    return [int(math.floor(255 * (t + 1) / T + 0.5)) for t in range(T)]
+
+
+def _relative_luts() -> np.ndarray:
+    """[254, 256] uint8: row ``k`` maps a world code to ``1 + ((c - 1 - k) mod 254)``, 0 (and 255) to 0."""
+    c = np.arange(256)
+    k = np.arange(_NCODES)[:, None]
+    lut = 1 + np.mod(c[None, :] - 1 - k, _NCODES)
+    lut[:, 0] = 0
+    lut[:, 255] = 0
+    return np.ascontiguousarray(lut.astype(np.uint8))
+
+
+class Rasterizer:
+    """Renders :data:`CHANNELS` rasters of one :class:`~envs.layout.Layout` at one :class:`RasterConfig`.
+
+    Arguments:
+        layout: the junction; its static layers are drawn once here.
+        config: extents and resolution; the raster is ``[9, config.height, config.width]`` uint8.
+
+    Attributes worth knowing: ``height``, ``width``, ``mpp``; ``vehicle_signal_redraws`` and
+    ``pedestrian_signal_redraws`` count how often :meth:`set_signals` redrew each signal layer.
+    """
+
+    def __init__(self, layout: Layout, config: RasterConfig):
+        if not isinstance(layout, Layout):
+            raise ValueError(f"layout must be an envs.layout.Layout, got {type(layout).__name__}")
+        if not isinstance(config, RasterConfig):
+            raise ValueError(f"config must be a RasterConfig, got {type(config).__name__}")
+        self.layout = layout
+        self.config = config
+        self.mpp = mpp = float(config.meters_per_pixel)
+        self.height, self.width = config.height, config.width
+        self.num_arms = len(layout.arms)
+        xmin, ymin, xmax, ymax = (float(b) for b in layout.bounds)
+        self._xmin, self._ymax = xmin, ymax
+        self.world_width = int(math.ceil((xmax - xmin) / mpp - 1e-9))
+        self.world_height = int(math.ceil((ymax - ymin) / mpp - 1e-9))
+        shape = (self.world_height, self.world_width)
+
+        # static world layers (single channel while drawing)
+        drivable, self._dist = self._drivable_and_distance(shape)
+
+        lanes = np.zeros(shape, np.uint8)
+        lane_line_px = max(1, int(round(LANE_LINE_WIDTH_M / mpp)))
+        for line in layout.lane_centerlines():
+            self._draw_coded_polyline(lanes, np.asarray(line, dtype=np.float64), lane_line_px)
+
+        drawn = [c for c in range(len(layout.cross_drawn)) if layout.cross_drawn[c]]
+        self._cross_polys = [np.asarray(layout.crossing_polygon(c), dtype=np.float64) for c in drawn]
+        self._cross_arm = [int(layout.cross_arm[c]) for c in drawn]
+        crosswalk = self._fill(shape, [(self._cross_polys, 255)])
+        crosswalk[drivable == 0] = 0  # on the road by definition (kerb pixels may round either way)
+        sidewalk = self._fill(shape, [(layout.sidewalk_polygons(), 255)])
+        sidewalk[drivable > 0] = 0
+
+        # stop lines as 1 m wide rectangles over the inbound lanes (polygons, so no round caps)
+        self._stop_polys = []
+        for a in layout.arms:
+            p0, p1 = (np.asarray(p, dtype=np.float64) for p in layout.stop_line(a))
+            d = 0.5 * STOP_LINE_WIDTH_M * np.asarray(a.u, dtype=np.float64)
+            self._stop_polys.append(np.array([p0 - d, p1 - d, p1 + d, p0 + d]))
+
+        # the signal layers are 0 outside one region around the junction: keep their masters as ROIs
+        allp = self._wpx(np.concatenate(self._stop_polys + self._cross_polys))
+        lo = np.maximum(np.floor(allp.min(0)).astype(int) - 2, 0)
+        hi = np.minimum(np.ceil(allp.max(0)).astype(int) + 3, [self.world_width, self.world_height])
+        hi = np.maximum(hi, lo)
+        self._roi = (slice(int(lo[1]), int(hi[1])), slice(int(lo[0]), int(hi[0])))
+        self._roi_origin = (int(lo[0]), int(lo[1]))
+        roi_shape = (int(hi[1] - lo[1]), int(hi[0] - lo[0]))
+        self._roi_shape = roi_shape
+        self._vstate = np.zeros(self.num_arms, np.int64)
+        self._pstate = np.zeros(self.num_arms, np.int64)
+        self.vehicle_signal_redraws = 0
+        self.pedestrian_signal_redraws = 0
+
+        # warp sources: two interleaved 3-channel groups
+        zeros = np.zeros(shape, np.uint8)
+        self._group0 = cv2.merge([drivable, lanes, crosswalk])
+        self._group1 = cv2.merge([sidewalk, zeros, zeros])
+        self._drivable01 = (drivable > 0).astype(np.uint8)
+
+        H, W = self.height, self.width
+        self._dsize = (W, H)
+        self._buf0 = np.empty((H, W, 3), np.uint8)
+        self._buf1 = np.empty((H, W, 3), np.uint8)
+        self._luts = _relative_luts()
+        # pixel-map constants: world -> fixed-point raster pixel
+        self._col0 = config.side_m / mpp - 0.5
+        self._row0 = config.ahead_m / mpp - 0.5
+        self._out_shape = (len(CHANNELS), H, W)
+        # centre and half size of the raster (fixed point) for culling: pixel centres span 0..W-1
+        self._centre_fix = complex((W - 1) * 0.5 * _ONE, (H - 1) * 0.5 * _ONE)
+        self._half_w = (W - 1) * 0.5 * _ONE
+        self._half_hw = (H - W) * 0.5 * _ONE  # added to the column half size gives the row half size
+        self._step_key = np.arange(64) * 4  # group key = 4 * sample + channel
+        self._key_grid = np.arange(4 * 64 + 1)
+        self._fade = [_fade_values(t) if t else [] for t in range(17)]
+        self._partner_idx = np.zeros((0, 0), np.intp)
+        self._box_cache = None
+
+    # ------------------------------------------------------------------------------------------
+    # drawing helpers (world image)
+    def _wpx(self, pts, scale: int = 1) -> np.ndarray:
+        """World points [..., 2] -> world-image pixel coordinates (u, v), float (``scale``: supersampling)."""
+        p = np.asarray(pts, dtype=np.float64)
+        m = self.mpp / scale
+        return np.stack(((p[..., 0] - self._xmin) / m - 0.5, (self._ymax - p[..., 1]) / m - 0.5), -1)
+
+    def _wfix(self, pts, scale: int = 1) -> np.ndarray:
+        """World points [n, 2] -> int32 fixed-point world-image pixels for cv2 (``shift=SHIFT``)."""
+        return np.rint(self._wpx(pts, scale) * _ONE).astype(np.int32)
+
+    @property
+    def _scale(self) -> int:
+        """Supersampling of the polygon layers: fine pixels of at most DISTANCE_RESOLUTION_M."""
+        return max(1, int(math.ceil(self.mpp / DISTANCE_RESOLUTION_M - 1e-9)))
+
+    def _fill(self, shape: tuple[int, int], items, origin: tuple[int, int] = (0, 0)) -> np.ndarray:
+        """A uint8 layer of ``shape`` (whose pixel (0, 0) is world-image pixel ``origin``) holding
+        ``items`` = [(world polygons, value), ...] drawn in order.
+
+        Drawn ``_scale`` times finer and sampled at the pixel centres, so that a pixel takes the value
+        of the polygon covering its centre (cv2 alone also fills every pixel an outline touches).
+        """
+        k = self._scale
+        fine = np.zeros((shape[0] * k, shape[1] * k), np.uint8)
+        off = np.array(origin, np.int32) * (k * _ONE)
+        for polys, value in items:
+            for p in polys:  # one call each: a call fills by the even-odd rule, cancelling overlaps
+                cv2.fillPoly(fine, [self._wfix(p, k) - off], int(value), cv2.LINE_8, SHIFT)
+        return np.ascontiguousarray(fine[k // 2::k, k // 2::k])
+
+    def _drivable_and_distance(self, shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+        """The drivable layer (uint8 0/255) and the metres from each pixel centre to the drivable area.
+
+        cv2 polygons also fill every pixel their outline touches, which makes a shape up to half a
+        pixel fatter (at 0.5 m/px, 0.25 m per kerb). So the road is drawn at a resolution of at
+        most 0.125 m, a pixel is drivable where the fine road covers its centre, and the distance is
+        sampled bilinearly at the pixel centres from the fine distance transform. There,
+        distanceTransform measures pixel centre to the nearest drivable pixel centre, and half a
+        pixel less is the distance to that pixel's edge (exact for straight kerbs).
+        """
+        lay = self.layout
+        scale = self._scale
+        fine_mpp = self.mpp / scale
+        fine = np.zeros((shape[0] * scale, shape[1] * scale), np.uint8)
+        for poly in [lay.junction_polygon()] + [lay.arm_road_polygon(a) for a in lay.arms]:
+            cv2.fillPoly(fine, [self._wfix(poly, scale)], 255, cv2.LINE_8, SHIFT)  # one call each (even-odd rule)
+        # each connector as wide as the swept path of the longest vehicle on it (layout.connector_sweeps)
+        for c, width in lay.connector_sweeps:
+            px = max(1, int(round(width / fine_mpp)))
+            cv2.polylines(fine, [self._wfix(c, scale)], False, 255, px, cv2.LINE_8, SHIFT)
+        off = (fine == 0).astype(np.uint8)
+        dist = cv2.distanceTransform(off, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+        dist = np.where(off > 0, (dist - 0.5) * fine_mpp, 0.0).astype(np.float32)
+        if scale == 1:
+            return fine, dist
+        drivable = np.ascontiguousarray(fine[scale // 2::scale, scale // 2::scale])
+        dist = cv2.resize(dist, (shape[1], shape[0]), interpolation=cv2.INTER_LINEAR)  # at the pixel centres
+        dist[drivable > 0] = 0.0
+        return drivable, dist
+
+    def _draw_coded_polyline(self, img: np.ndarray, line: np.ndarray, thickness: int) -> None:
+        """Draw a polyline, each segment valued by its heading code; runs of equal code in one call."""
+        if len(line) < 2:
+            return
+        d = np.diff(line, axis=0)
+        keep = np.hypot(d[:, 0], d[:, 1]) > 1e-9
+        if not keep.all():
+            line = np.vstack((line[:1], line[1:][keep]))
+            d = d[keep]
+            if len(line) < 2:
+                return
+        codes = heading_code(np.arctan2(d[:, 1], d[:, 0]))
+        fix = self._wfix(line)
+        starts = np.concatenate(([0], np.flatnonzero(np.diff(codes.astype(np.int16))) + 1))
+        ends = np.append(starts[1:], len(codes))
+        for s, e in zip(starts, ends, strict=True):
+            cv2.polylines(img, [fix[s:e + 1]], False, int(codes[s]), thickness, cv2.LINE_8, SHIFT)
+
+    # ------------------------------------------------------------------------------------------
+    # signals
+    def set_signals(self, vehicle_state: np.ndarray, pedestrian_state: np.ndarray) -> None:
+        """Set the signal layers from per-arm states (see :data:`VEHICLE_SIGNAL_VALUES`,
+        :data:`PEDESTRIAN_SIGNAL_VALUES`). A layer is redrawn only when its state changed since the
+        last call (initially all 0, both layers blank)."""
+        v = self._check_state(vehicle_state, "vehicle_state")
+        p = self._check_state(pedestrian_state, "pedestrian_state")
+        if not np.array_equal(v, self._vstate):
+            items = [([poly], VEHICLE_SIGNAL_VALUES[v[a]]) for a, poly in enumerate(self._stop_polys) if v[a]]
+            self._group1[self._roi + (1,)] = self._fill(self._roi_shape, items, self._roi_origin)
+            self._vstate = v
+            self.vehicle_signal_redraws += 1
+        if not np.array_equal(p, self._pstate):
+            items = [([poly], PEDESTRIAN_SIGNAL_VALUES[p[arm]])
+                     for arm, poly in zip(self._cross_arm, self._cross_polys, strict=True) if p[arm]]
+            layer = self._fill(self._roi_shape, items, self._roi_origin)
+            layer[self._group0[self._roi + (2,)] == 0] = 0  # exactly on the crosswalk layer
+            self._group1[self._roi + (2,)] = layer
+            self._pstate = p
+            self.pedestrian_signal_redraws += 1
+
+    def _check_state(self, state, name: str) -> np.ndarray:
+        s = np.asarray(state)
+        if s.shape != (self.num_arms,):
+            raise ValueError(f"{name} must have shape ({self.num_arms},) (one state per arm), got {s.shape}")
+        if s.dtype.kind not in "iub":
+            raise ValueError(f"{name} must hold integer states 0..3, got dtype {s.dtype}")
+        s = s.astype(np.int64)
+        if s.size and (s.min() < 0 or s.max() > 3):
+            raise ValueError(f"{name} states must be in 0..3, got {s.tolist()}")
+        return s
+
+    # ------------------------------------------------------------------------------------------
+    # frames
+    def _frame(self, origin, heading) -> tuple[float, float, float]:
+        o = np.asarray(origin, dtype=np.float64)
+        if o.shape != (2,):
+            raise ValueError(f"origin must have shape (2,), got {o.shape}")
+        h = np.asarray(heading, dtype=np.float64)
+        if h.shape != ():
+            raise ValueError(f"heading must be a scalar (rad), got shape {h.shape}")
+        ox, oy, h = float(o[0]), float(o[1]), float(h)
+        if not (math.isfinite(ox) and math.isfinite(oy) and math.isfinite(h)):
+            raise ValueError(f"origin and heading must be finite, got {(ox, oy)}, {h}")
+        return ox, oy, h
+
+    def _warp_matrix(self, ox: float, oy: float, h: float) -> np.ndarray:
+        """2x3 map from raster pixel (col, row) to world-image pixel (u, v) (for WARP_INVERSE_MAP)."""
+        c, s = math.cos(h), math.sin(h)
+        mpp = self.mpp
+        uo = (ox - self._xmin) / mpp - 0.5
+        vo = (self._ymax - oy) / mpp - 0.5
+        a = 0.5 - self.config.side_m / mpp  # x_t / mpp = col + a
+        b = self.config.ahead_m / mpp - 0.5  # y_t / mpp = b - row
+        return np.array([[s, -c, uo + s * a + c * b], [c, s, vo + c * a - s * b]])
+
+    def world_to_pixel(self, points, origin, heading) -> np.ndarray:
+        """World points [..., 2] -> raster (col, row) [..., 2], float (pixel centres at integers)."""
+        ox, oy, h = self._frame(origin, heading)
+        p = np.asarray(points, dtype=np.float64)
+        if p.ndim < 1 or p.shape[-1] != 2:
+            raise ValueError(f"points must have shape [..., 2], got {p.shape}")
+        t = world_to_target(p, (ox, oy), h)
+        return np.stack(((t[..., 0] + self.config.side_m) / self.mpp - 0.5,
+                         (self.config.ahead_m - t[..., 1]) / self.mpp - 0.5), -1)
+
+    def distance_at(self, points) -> np.ndarray:
+        """Metres from world points [..., 2] to the drivable area (0 on it), from the world-frame
+        distance map (nearest pixel; points outside the map read the nearest border pixel)."""
+        p = np.asarray(points, dtype=np.float64)
+        if p.ndim < 1 or p.shape[-1] != 2:
+            raise ValueError(f"points must have shape [..., 2], got {p.shape}")
+        uv = np.rint(self._wpx(p)).astype(np.intp)
+        h, w = self._dist.shape
+        return self._dist[np.clip(uv[..., 1], 0, h - 1), np.clip(uv[..., 0], 0, w - 1)]
+
+    def pixel_to_world(self, colrow, origin, heading) -> np.ndarray:
+        """Inverse of :meth:`world_to_pixel`: raster (col, row) [..., 2] -> world points [..., 2]."""
+        ox, oy, h = self._frame(origin, heading)
+        q = np.asarray(colrow, dtype=np.float64)
+        if q.ndim < 1 or q.shape[-1] != 2:
+            raise ValueError(f"colrow must have shape [..., 2], got {q.shape}")
+        t = np.stack((-self.config.side_m + (q[..., 0] + 0.5) * self.mpp,
+                      self.config.ahead_m - (q[..., 1] + 0.5) * self.mpp), -1)
+        return target_to_world(t, (ox, oy), h)
+
+    # ------------------------------------------------------------------------------------------
+    # maps
+    def drivable_mask(self, origin, heading, out=None) -> np.ndarray:
+        """uint8 [H, W]: 1 where drivable, 0 elsewhere (and outside the layout bounds)."""
+        M = self._warp_matrix(*self._frame(origin, heading))
+        out = self._check_plane(out, np.uint8, "out")
+        cv2.warpAffine(self._drivable01, M, self._dsize, out, _WARP_NEAREST)
+        return out
+
+    def drivable_distance(self, origin, heading, out=None) -> np.ndarray:
+        """float32 [H, W]: metres from each pixel centre to the nearest drivable pixel, 0 inside.
+
+        Computed once per layout in the world frame and warped bilinearly. Beyond the layout bounds
+        the value of the nearest border pixel is used (a lower bound; never 0, since nothing
+        drivable touches the bounds).
+        """
+        M = self._warp_matrix(*self._frame(origin, heading))
+        out = self._check_plane(out, np.float32, "out")
+        cv2.warpAffine(self._dist, M, self._dsize, out, _WARP_LINEAR, cv2.BORDER_REPLICATE)
+        return out
+
+    def _check_plane(self, out, dtype, name: str) -> np.ndarray:
+        shape = (self.height, self.width)
+        if out is None:
+            return np.empty(shape, dtype)
+        if (not isinstance(out, np.ndarray) or out.shape != shape or out.dtype != dtype
+                or not out.flags.c_contiguous):
+            raise ValueError(f"{name} must be a C-contiguous {np.dtype(dtype).name} array of shape {shape}, got "
+                             f"{getattr(out, 'dtype', type(out).__name__)} {getattr(out, 'shape', '')}")
+        return out
+
+    # ------------------------------------------------------------------------------------------
+    def render(self, origin, heading, hist_xy, hist_heading, hist_valid, length, width, cls, target: int,
+               out=None) -> np.ndarray:
+        """Raster [9, H, W] uint8 of the view of a target at ``origin`` [2] (world m) with ``heading`` (rad).
+
+        Arguments (world frame, T history samples oldest first, the last one current; N agents):
+            hist_xy: [T, N, 2] positions; hist_heading: [T, N] rad; hist_valid: [T, N] bool (the
+                samples marked valid must be finite; the others may hold anything)
+            length, width: [N] box size in m; cls: [N] int (0 car, 1 van, 2 truck, 3 pedestrian)
+            target: index in N of the target agent (drawn in the ``target`` channel)
+            out: optional C-contiguous uint8 [9, H, W] to write into (fully overwritten)
+        """
+        ox, oy, h = self._frame(origin, heading)
+        xy = np.ascontiguousarray(hist_xy, dtype=np.float64)
+        if xy.ndim != 3 or xy.shape[2] != 2 or xy.shape[0] < 1:
+            raise ValueError(f"hist_xy must have shape [T, N, 2] with T >= 1, got {xy.shape}")
+        T, N = xy.shape[0], xy.shape[1]
+        hh = np.asarray(hist_heading, dtype=np.float64)
+        if hh.shape != (T, N):
+            raise ValueError(f"hist_heading must have shape (T, N) = {(T, N)}, got {hh.shape}")
+        valid = np.asarray(hist_valid)
+        if valid.shape != (T, N):
+            raise ValueError(f"hist_valid must have shape (T, N) = {(T, N)}, got {valid.shape}")
+        if valid.dtype != np.bool_:
+            valid = valid.astype(bool)
+        ln = np.asarray(length, dtype=np.float64)
+        if ln.shape != (N,):
+            raise ValueError(f"length must have shape (N,) = ({N},), got {ln.shape}")
+        wd = np.asarray(width, dtype=np.float64)
+        if wd.shape != (N,):
+            raise ValueError(f"width must have shape (N,) = ({N},), got {wd.shape}")
+        cl = np.asarray(cls)
+        if cl.shape != (N,):
+            raise ValueError(f"cls must have shape (N,) = ({N},), got {cl.shape}")
+        # (negative classes, seen unsigned, are out of range too)
+        if cl.dtype.kind not in "iu" or (N and cl.view(_UNSIGNED[cl.itemsize]).max() > PEDESTRIAN):
+            raise ValueError(f"cls must hold integer classes 0..{PEDESTRIAN}, got {cl!r}")
+        ch = _CLASS_CHANNEL[cl]  # channel of each agent's boxes
+        if isinstance(target, (bool, np.bool_)) or not isinstance(target, (int, np.integer)) or not 0 <= target < N:
+            raise ValueError(f"target must be an agent index in [0, {N}), got {target!r}")
+        if out is None:
+            out = np.empty(self._out_shape, np.uint8)
+        elif (not isinstance(out, np.ndarray) or out.shape != self._out_shape or out.dtype != np.uint8
+              or not out.flags.c_contiguous):
+            raise ValueError(f"out must be a C-contiguous uint8 array of shape {self._out_shape}, got "
+                             f"{getattr(out, 'dtype', type(out).__name__)} {getattr(out, 'shape', '')}")
+
+        # static layers: two 3-channel warps, de-interleaved straight into out[c] (positional
+        # arguments: cv2's keyword parsing costs ~6 us a call)
+        M = self._warp_matrix(ox, oy, h)
+        cv2.warpAffine(self._group0, M, self._dsize, self._buf0, _WARP_NEAREST)
+        cv2.split(self._buf0, [out[0], out[1], out[2]])
+        cv2.warpAffine(self._group1, M, self._dsize, self._buf1, _WARP_NEAREST)
+        cv2.split(self._buf1, [out[3], out[4], out[5]])
+        lane = out[CH_LANE]
+        cv2.LUT(lane, self._luts[_heading_shift(h)], lane)
+
+        out[CH_TARGET:].fill(0)
+        if not self.config.fade_history and T > 1:
+            xy, hh, valid, T = xy[-1:], hh[-1:], valid[-1:], 1
+        ch[int(target)] = 0
+        self._draw_agents(out, ox, oy, h, xy, hh, valid, ln, wd, ch, T)
+        return out
+
+    def _draw_agents(self, out, ox, oy, h, xy, hh, valid, ln, wd, ch, T) -> None:
+        """Oriented boxes of every visible (sample, agent): one ``cv2.fillPoly`` per (channel, sample).
+
+        Positions and box offsets are complex numbers in fixed-point raster pixels (col + i row), so
+        the whole geometry takes a handful of numpy operations (each costs about a microsecond).
+        """
+        N = xy.shape[1]
+        c, s = math.cos(h), math.sin(h)
+        f = _ONE / self.mpp  # fixed-point units per metre
+        # raster pixel of world w = x + i y: col + i row = conj(w - o) * f (sin h - i cos h) + (col0 + i row0)
+        k = complex(s * f, -c * f)
+        w = xy.view(np.complex128)[..., 0]
+        z = np.conj(w)
+        z *= k
+        z += complex(self._col0 * _ONE, self._row0 * _ONE) - complex(ox, -oy) * k
+        q, reach = self._boxes(ln, wd)
+        # culling: a box (inside its circumcircle) that can reach a pixel centre
+        d = z - self._centre_fix
+        vis = np.abs(d.real) <= reach
+        vis &= np.abs(d.imag) <= reach + self._half_hw
+        vis &= valid
+        if T > 1:  # a sample exactly repeated by the next one (an agent standing still) is drawn over: skip it
+            rep = w[:-1] == w[1:]
+            rep &= hh[:-1] == hh[1:]
+            rep &= valid[1:]
+            vis[:-1] &= ~rep
+        sel = vis.ravel().nonzero()[0]  # t-major
+        if sel.size == 0:
+            return
+        key = (self._step_key[:T, None] + ch).ravel()[sel] if T <= 64 else (np.arange(T)[:, None] * 4 + ch).ravel()[sel]
+        order = np.argsort(key, kind="stable")  # by (sample, channel), oldest first
+        sel, key = sel[order], key[order]
+        # corner offsets f + l, f - l, -f - l, -f + l (forward f, left l) = conj(e^{i(heading - h)}) * q
+        rot = np.exp(1j * (h - hh.ravel()[sel]))
+        off = q[sel % N]
+        off *= rot[:, None]
+        zs = z.ravel()[sel]
+        corners = off + zs[:, None]
+        poly = np.rint(corners.view(np.float64)).reshape(-1, 4, 2).astype(np.int32)
+        K = sel.size
+        G = 4 * T
+        bounds = np.searchsorted(key, self._key_grid[: G + 1] if G < len(self._key_grid) else np.arange(G + 1))
+        bounds = bounds.tolist()
+        gmax = max(map(operator.sub, bounds[1:], bounds[:-1]))
+        planes = (out[CH_TARGET], out[CH_VEHICLES], out[CH_PEDESTRIANS], None)
+        values = self._fade[T] if T < len(self._fade) else _fade_values(T)
+
+        # cv2.fillPoly fills by the even-odd rule: where two boxes of one call overlap their common
+        # interior stays empty. In every pair of a group whose bounding rectangles overlap (by more
+        # than half a pixel) the earlier box is therefore left out of the group's call and drawn by
+        # itself (same rasterization rules), which leaves no overlapping pair inside any one call.
+        alone = None
+        if gmax > 1:
+            # bounding rectangles as intervals; groups are moved apart in x so that boxes of
+            # different groups never meet; index K is a sentinel that meets nothing
+            a0, a1 = off[:, 0], off[:, 1]
+            ex = np.maximum(np.abs(a0.real), np.abs(a1.real))
+            ex -= _OVERLAP_TOL
+            ey = np.maximum(np.abs(a0.imag), np.abs(a1.imag))
+            ey -= _OVERLAP_TOL
+            x = key * _GROUP_GAP + zs.real
+            box = np.empty((4, K + 1))
+            box[:2, K], box[2:, K] = np.inf, -np.inf
+            np.subtract(x, ex, out=box[0, :K])
+            np.subtract(zs.imag, ey, out=box[1, :K])
+            np.add(x, ex, out=box[2, :K])
+            np.add(zs.imag, ey, out=box[3, :K])
+            j = np.minimum(self._partners(K, gmax - 1), K)  # partners up to a group's size ahead
+            lox, loy, hix, hiy = box
+            hit = lox[j] < hix[:K, None]
+            hit &= hix[j] > lox[:K, None]
+            hit &= loy[j] < hiy[:K, None]
+            hit &= hiy[j] > loy[:K, None]
+            if hit.any():
+                alone = np.flatnonzero(hit.any(1))
+        if alone is None:
+            for g in range(G):
+                i0, i1 = bounds[g], bounds[g + 1]
+                if i1 > i0:
+                    cv2.fillPoly(planes[g & 3], poly[i0:i1], values[g >> 2], cv2.LINE_8, SHIFT)
+            return
+        keep = np.ones(K, bool)
+        keep[alone] = False
+        batch = poly[keep]
+        shift = np.searchsorted(alone, bounds).tolist()  # alone boxes before each group boundary
+        alone = alone.tolist()
+        p = 0
+        for g in range(G):
+            i0, i1 = bounds[g], bounds[g + 1]
+            if i1 == i0:
+                continue
+            img, val = planes[g & 3], values[g >> 2]
+            cv2.fillPoly(img, batch[i0 - shift[g]:i1 - shift[g + 1]], val, cv2.LINE_8, SHIFT)
+            while p < len(alone) and alone[p] < i1:
+                m = alone[p]
+                cv2.fillPoly(img, poly[m:m + 1], val, cv2.LINE_8, SHIFT)
+                p += 1
+
+    def _partners(self, K: int, D: int) -> np.ndarray:
+        """[K, D] view: row i holds i + 1 .. i + D (cached)."""
+        P = self._partner_idx
+        if P.shape[0] < K or P.shape[1] < D:
+            P = np.arange(max(K, P.shape[0]))[:, None] + np.arange(1, max(D, P.shape[1]) + 1)
+            self._partner_idx = P
+        return P[:K, :D]
+
+    def _boxes(self, ln: np.ndarray, wd: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Per agent: the unrotated corner offsets (:meth:`_box_q`) and the culling reach (half the
+        raster's width plus the box's circumradius), fixed point; cached for unchanged sizes."""
+        sizes = ln.tobytes() + wd.tobytes()
+        cache = self._box_cache
+        if cache is not None and cache[0] == sizes:
+            return cache[1], cache[2]
+        q = self._box_q(ln, wd, _ONE / self.mpp)
+        reach = self._half_w + np.abs(q[:, 0])
+        self._box_cache = (sizes, q, reach)
+        return q, reach
+
+    def _box_q(self, ln: np.ndarray, wd: np.ndarray, f: float) -> np.ndarray:
+        """[N, 4] complex: the corner offsets of each box before rotation, (-w - i l, w - i l, w + i l, -w + i l)
+        with w, l the half width and length in fixed-point pixels, each less _BOX_INSET (cv2 also fills
+        the pixels an outline passes through: on average about half a pixel around a polygon)."""
+        hw = np.maximum(wd * (0.5 * f) - _BOX_INSET, 0.0)
+        hl = np.maximum(ln * (0.5 * f) - _BOX_INSET, 0.0)
+        return hw[:, None] * _Q_W + hl[:, None] * _Q_L

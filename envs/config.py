@@ -311,10 +311,11 @@ class WorldConfig(ConfigBase):
     control_hz: float = 5.0
     """Rate of the vehicle controllers (IDM, steering); commands hold between updates while pymunk
     integrates and detects contacts every ``dt``."""
-    decision_hz: float = 2.5
+    decision_hz: float = 2.0
     """Rate of the decision layer: each driver and pedestrian re-perceives the scene (leaders, stop
     points, junction access, stepping out) every 1 / decision_hz s, i.e. with a human-like reaction
-    time; arrivals are drawn at this rate too. Must divide control_hz."""
+    time of 0.5 s; arrivals are drawn at this rate too. Each decision also starts a control period.
+    At most control_hz."""
     random_layout: bool = False
     """Draw a new layout from the seed at every reset (``layout`` is then ignored)."""
 
@@ -338,9 +339,10 @@ class WorldConfig(ConfigBase):
         k = 1.0 / (self.control_hz * self.dt)
         if abs(k - round(k)) > 1e-6 or round(k) < 1:
             _fail(cn, "control_hz", f"1 / (control_hz * dt) = {k:g} must be a whole number >= 1 of physics steps")
-        k = self.control_hz / self.decision_hz
-        if abs(k - round(k)) > 1e-6 or round(k) < 1:
-            _fail(cn, "decision_hz", f"control_hz / decision_hz = {k:g} must be a whole number >= 1")
+        k = 1.0 / (self.decision_hz * self.dt)
+        if abs(k - round(k)) > 1e-6 or self.decision_hz > self.control_hz + 1e-9:
+            _fail(cn, "decision_hz", f"1 / (decision_hz * dt) = {k:g} must be a whole number of physics steps, "
+                  f"and decision_hz at most control_hz ({self.control_hz:g})")
         if not isinstance(self.random_layout, bool):
             _fail(cn, "random_layout", f"must be a bool, got {self.random_layout!r}")
 
@@ -354,7 +356,7 @@ class WorldConfig(ConfigBase):
 
     @property
     def steps_per_decision(self) -> int:
-        return self.steps_per_control * int(round(self.control_hz / self.decision_hz))
+        return int(round(1.0 / (self.decision_hz * self.dt)))
 
     @property
     def history_len(self) -> int:

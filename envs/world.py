@@ -275,6 +275,8 @@ class World:
         self._control_every = cfg.steps_per_control
         self._control_dt = cfg.steps_per_control * cfg.dt
         self._progress_time = 0.0
+        self._next_control = 0
+        self._next_decide = 0
         k = len(L.arms)
         rates = np.concatenate((np.full(k, cfg.traffic.vehicle_rate_per_arm),
                                 np.full(k, cfg.traffic.pedestrian_rate_per_arm if self.P else 0.0)))
@@ -609,12 +611,16 @@ class World:
     def _step_once(self) -> None:
         cfg = self.config
         k = self.step_count
-        phase = k % self._control_every
-        if phase == 0 or self._force_control:
-            if k % self._decide_every == 0:
-                self._decide()
-            # a new external command applies at once, until the next regular control tick
-            self._control((self._control_every - phase) * cfg.dt)
+        control = self._force_control or k >= self._next_control
+        if k >= self._next_decide:
+            self._decide()
+            self._next_decide = k + self._decide_every
+            control = True
+        if control:
+            # commands hold for one control period; a new external command (or a new decision)
+            # starts a period at once
+            self._control(self._control_dt)
+            self._next_control = k + self._control_every
             self._force_control = False
             # arc lengths only change here: agents past their path's end leave
             done = self.s > self._s_end
@@ -950,11 +956,13 @@ class World:
 
     def footprint(self, slot: int) -> np.ndarray:
         """World corners [4, 2] of an agent's box (front-left, front-right, rear-right, rear-left)."""
-        c, s = math.cos(self.heading[slot]), math.sin(self.heading[slot])
-        f = np.array([c, s]) * (self.length[slot] / 2)
-        r = np.array([s, -c]) * (self.width[slot] / 2)
-        p = self.pos[slot]
-        return np.stack((p + f - r, p + f + r, p - f + r, p - f - r))
+        h = float(self.heading[slot])
+        c, s = math.cos(h), math.sin(h)
+        hl, hw = float(self.length[slot]) * 0.5, float(self.width[slot]) * 0.5
+        fx, fy, rx, ry = c * hl, s * hl, s * hw, -c * hw
+        x, y = float(self.pos[slot, 0]), float(self.pos[slot, 1])
+        return np.array([[x + fx - rx, y + fy - ry], [x + fx + rx, y + fy + ry],
+                         [x - fx + rx, y - fy + ry], [x - fx - rx, y - fy - ry]])
 
     def offroad_distance(self, slot: int) -> float:
         """How far (m) the farthest corner of an agent's box lies outside the drivable area (0 if on it)."""

@@ -26,7 +26,8 @@ from envs import LayoutConfig, RasterConfig, TrafficConfig, WorldConfig
         (TrafficConfig, {"jaywalk_probability": 1.5}, "jaywalk_probability"),
         (WorldConfig, {"dt": 0.0}, "dt"),
         (WorldConfig, {"history_hz": 3.0}, "history_hz"),
-        (WorldConfig, {"decision_hz": 2.0}, "decision_hz"),
+        (WorldConfig, {"decision_hz": 3.0}, "decision_hz"),
+        (WorldConfig, {"decision_hz": 10.0}, "decision_hz"),  # faster than control_hz
     ],
 )
 def test_bad_values_name_the_field(cls, kwargs, field):

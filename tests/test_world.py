@@ -130,7 +130,12 @@ def test_contacts_are_detected_by_pymunk():
 def test_histories_in_target_frame():
     w = World(seed=5)
     w.step(3)  # not on a sample: histories refer to the latest 2 Hz sample
-    slot = int(w.vehicle_slots[np.argmax(w.speed[w.vehicle_slots])])
+    sampled = [int(i) for i in w.vehicle_slots if w.hist_id[w.hist_ptr, i] == w.agent_id[i]]
+    slot = max(sampled, key=lambda i: w.speed[i])
+    fresh = [int(i) for i in w.vehicle_slots if int(i) not in sampled]
+    for i in fresh:  # spawned after the latest sample: no target frame yet
+        with pytest.raises(ValueError, match="no sample"):
+            w.agent_histories(i)
     h = w.agent_histories(slot)
     tgt = h["target"]
     assert tgt.shape == (5, 5) and tgt.dtype == np.float32

@@ -1,0 +1,327 @@
+"""Gymnasium environment: a learning vehicle crosses the junction among scripted traffic."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from .config import VEHICLE_CLASSES, ConfigBase, TrafficConfig, WorldConfig, _fail
+from .layout import TURN_NAMES
+from .observations import build_observation, observation_space
+from .world import STEER_MAX, World
+
+__all__ = ["IntersectionConfig", "IntersectionEnv", "Learner"]
+
+ROUTES = ("random", *TURN_NAMES)
+REWARD_TERMS = ("progress", "arrival", "collision", "offroad", "comfort")
+
+
+@dataclass(frozen=True)
+class IntersectionConfig(ConfigBase):
+    """Configuration of :class:`IntersectionEnv` (every constructor keyword is one of these fields)."""
+
+    world: WorldConfig = field(default_factory=lambda: WorldConfig(traffic=TrafficConfig(max_vehicles=16,
+                                                                                         max_pedestrians=10)))
+    """The simulator (layout, traffic, raster, rates); a dict is accepted (its missing fields take
+    :class:`WorldConfig`'s defaults; the env's default has at most 16 vehicles and 10 pedestrians)."""
+    policy_hz: float = 2.0
+    """Actions per simulated second; each action holds for 1 / policy_hz s of physics steps. The
+    default matches the 2 Hz grid of the histories, so every observation is taken on a sample."""
+    action_mode: str = "continuous"
+    """"continuous": Box [acceleration m/s^2, steering angle rad]. "discrete": one of
+    ``discrete_accels`` while a path-tracking controller steers along the route."""
+    discrete_accels: tuple[float, ...] = (-6.0, -3.0, 0.0, 1.5, 3.0)
+    accel_range: tuple[float, float] = (-6.0, 3.0)
+    ego_route: str = "random"
+    """"random", "left", "straight" or "right"."""
+    ego_class: int = 0
+    """0 car, 1 van, 2 truck."""
+    ego_start_speed_mps: float = 6.0
+    ego_start_distance_m: float = 35.0
+    """Distance from the ego's start to its stop line."""
+    max_agents: int = 16
+    """N, the number of nearest agents whose histories are observed."""
+    observe_raster: bool = True
+    max_episode_s: float = 40.0
+    episodes_per_world: int = 16
+    """A fresh world (new traffic; a new layout if ``world.random_layout``) is built by
+    ``reset(seed=...)`` and after this many episodes; in between, ``reset()`` removes the old ego
+    and places a new one into the running traffic, which skips the warm-up."""
+    reward_progress_per_m: float = 0.05
+    reward_arrival: float = 5.0
+    reward_collision: float = -10.0
+    reward_offroad: float = -10.0
+    reward_comfort: float = -0.002
+    """Times the integral of (longitudinal^2 + lateral^2) acceleration over the step."""
+    offroad_tolerance_m: float = 0.3
+    """How far a corner of the ego may stick out of the drivable area before it is off-road."""
+    arrival_distance_m: float = 20.0
+    """The ego has arrived this far past the junction exit along its route."""
+
+    def __post_init__(self) -> None:
+        cn = type(self).__name__
+        if isinstance(self.world, dict):
+            object.__setattr__(self, "world", WorldConfig.from_dict(self.world))
+        elif not isinstance(self.world, WorldConfig):
+            _fail(cn, "world", f"must be a WorldConfig or a dict, got {type(self.world).__name__}")
+        self._positive("policy_hz", "ego_start_distance_m", "max_episode_s", "arrival_distance_m")
+        k = 1.0 / (self.policy_hz * self.world.dt)
+        if abs(k - round(k)) > 1e-6 or round(k) < 1:
+            _fail(cn, "policy_hz", f"1 / (policy_hz * world.dt) = {k:g} must be a whole number of physics steps")
+        if self.action_mode not in ("continuous", "discrete"):
+            _fail(cn, "action_mode", f"must be 'continuous' or 'discrete', got {self.action_mode!r}")
+        d = self.discrete_accels
+        if not (isinstance(d, (tuple, list)) and len(d) >= 2 and all(isinstance(x, (int, float)) for x in d)):
+            _fail(cn, "discrete_accels", f"must be at least two accelerations, got {d!r}")
+        object.__setattr__(self, "discrete_accels", tuple(float(x) for x in d))
+        self._pair("accel_range", lo=-20.0)
+        if not (self.accel_range[0] < 0 < self.accel_range[1]):
+            _fail(cn, "accel_range", f"must bracket 0, got {self.accel_range}")
+        if self.ego_route not in ROUTES:
+            _fail(cn, "ego_route", f"must be one of {ROUTES}, got {self.ego_route!r}")
+        self._int_range("ego_class", 0, len(VEHICLE_CLASSES) - 1)
+        self._nonneg("ego_start_speed_mps", "offroad_tolerance_m")
+        self._int_range("max_agents", 1, 256)
+        self._int_range("episodes_per_world", 1)
+        if not isinstance(self.observe_raster, bool):
+            _fail(cn, "observe_raster", f"must be a bool, got {self.observe_raster!r}")
+        for n in ("reward_progress_per_m", "reward_arrival", "reward_collision", "reward_offroad", "reward_comfort"):
+            v = getattr(self, n)
+            if not isinstance(v, (int, float)) or not math.isfinite(v):
+                _fail(cn, n, f"must be a finite number, got {v!r}")
+
+    @property
+    def steps_per_action(self) -> int:
+        return int(round(1.0 / (self.policy_hz * self.world.dt)))
+
+
+class Learner:
+    """Bookkeeping of one learning vehicle: spawn, command, reward terms, end of its episode."""
+
+    def __init__(self, cfg: IntersectionConfig):
+        self.cfg = cfg
+        self.slot = -1
+        self.agent_id = -1
+        self.done = False
+
+    def spawn(self, world: World, rng: np.random.Generator) -> None:
+        cfg = self.cfg
+        L = world.layout
+        if self.slot >= 0 and world.active[self.slot] and world.agent_id[self.slot] == self.agent_id:
+            world.remove(self.slot)  # the previous episode's vehicle
+        self.slot = -1
+        routes = np.arange(len(L.veh))
+        if cfg.ego_route != "random":
+            routes = routes[L.route_turn == TURN_NAMES.index(cfg.ego_route)]
+        if len(routes) == 0:
+            raise ValueError(f"IntersectionConfig.ego_route: this layout has no {cfg.ego_route!r} route")
+        auto = cfg.action_mode == "discrete"
+        length = VEHICLE_CLASSES[cfg.ego_class][1]
+        for _ in range(60):
+            # turns in random order (each equally likely first), then the lanes offering that turn
+            turns = rng.permutation(np.unique(L.route_turn[routes]))
+            order = [r for t in turns for r in rng.permutation(routes[L.route_turn[routes] == t])]
+            for r in order:
+                s = max(length / 2 + 1.0, float(L.route_s_stop[r]) - cfg.ego_start_distance_m)
+                slot = world.spawn_vehicle(int(r), cls=cfg.ego_class, s=s, speed=cfg.ego_start_speed_mps,
+                                           external=True, auto_steer=auto)
+                if slot >= 0:
+                    self._start(world, slot)
+                    return
+            world.step(world.config.steps_per_sample)  # the junction is full: let traffic move
+        raise RuntimeError("could not place the learning vehicle: every start position stayed occupied")
+
+    def _start(self, world: World, slot: int) -> None:
+        L = world.layout
+        self.slot = slot
+        self.agent_id = int(world.agent_id[slot])
+        self.done = False
+        p = world.path[slot]
+        self.s_arrive = float(L.route_s_mouth_out[p]) + self.cfg.arrival_distance_m
+        self.s_prev = float(world.s[slot])
+        self.route_id = int(L.route_turn[p])
+        self.route = TURN_NAMES[self.route_id]
+        self.n_contacts = len(world.contacts)
+
+    def command(self, world: World, action) -> None:
+        cfg = self.cfg
+        if cfg.action_mode == "discrete":
+            a = np.asarray(action)
+            if a.shape not in ((), (1,)) or not np.issubdtype(a.dtype, np.integer):
+                raise ValueError(f"action must be an integer in [0, {len(cfg.discrete_accels)}), got {action!r}")
+            k = int(a.reshape(()))
+            if not 0 <= k < len(cfg.discrete_accels):
+                raise ValueError(f"action must be an integer in [0, {len(cfg.discrete_accels)}), got {k}")
+            world.command(self.slot, cfg.discrete_accels[k], 0.0)
+            return
+        a = np.asarray(action, dtype=np.float64)
+        if a.shape != (2,):
+            raise ValueError(f"action must have shape (2,) = [acceleration, steering], got shape {a.shape}")
+        if not np.isfinite(a).all():
+            raise ValueError(f"action must be finite, got {a.tolist()}")
+        lo, hi = cfg.accel_range
+        world.command(self.slot, float(np.clip(a[0], lo, hi)), float(np.clip(a[1], -STEER_MAX, STEER_MAX)))
+
+    def evaluate(self, world: World, dt: float) -> tuple[float, bool, dict[str, Any]]:
+        """Reward terms for the step just simulated, and whether this vehicle's episode ended."""
+        cfg = self.cfg
+        i = self.slot
+        new = world.contacts[self.n_contacts:]
+        self.n_contacts = len(world.contacts)
+        collided = any(self.agent_id in (c[1], c[2]) for c in new)
+        offroad_m = world.offroad_distance(i)
+        offroad = offroad_m > cfg.offroad_tolerance_m
+        s = float(world.s[i])
+        progress = s - self.s_prev
+        self.s_prev = s
+        arrived = s >= self.s_arrive
+        a_lon, a_lat = float(world.accel[i]), float(world.speed[i] * world.yaw_rate[i])
+        terms = {
+            "progress": cfg.reward_progress_per_m * progress,
+            "arrival": cfg.reward_arrival if arrived else 0.0,
+            "collision": cfg.reward_collision if collided else 0.0,
+            "offroad": cfg.reward_offroad if offroad else 0.0,
+            "comfort": cfg.reward_comfort * (a_lon**2 + a_lat**2) * dt,
+        }
+        terminated = collided or offroad or arrived
+        info = {**{f"reward_{k}": v for k, v in terms.items()}, "progress_m": progress,
+                "speed_mps": float(world.speed[i]), "collided": collided, "offroad": offroad, "arrived": arrived,
+                "route": self.route_id}
+        return float(sum(terms.values())), terminated, info
+
+    def reset_info(self) -> dict[str, Any]:
+        """The step info's keys with neutral values (numbers only, so wrappers can tensorize it)."""
+        return {**{f"reward_{k}": 0.0 for k in REWARD_TERMS}, "progress_m": 0.0, "speed_mps": 0.0,
+                "collided": False, "offroad": False, "arrived": False, "route": self.route_id}
+
+
+class IntersectionEnv(gym.Env):
+    """A learning vehicle drives its route (left, straight or right) through a road junction among
+    scripted vehicles and pedestrians.
+
+    **Action space** (``action_mode``):
+
+    ==============  =========================================  ==================================
+    mode            space                                      meaning
+    ==============  =========================================  ==================================
+    continuous      ``Box([-6, -0.6], [3, 0.6], float32)``     acceleration (m/s^2), steering
+                                                               angle (rad, + = left); values out
+                                                               of range are clipped
+    discrete        ``Discrete(5)``                            acceleration from
+                                                               ``discrete_accels``; the route is
+                                                               tracked automatically
+    ==============  =========================================  ==================================
+
+    NaN or infinite actions, and actions of the wrong shape, raise ``ValueError``.
+
+    **Observation space**: a ``Dict``; see :func:`envs.observations.observation_space` (raster
+    [9, H, W] uint8, histories of the ``max_agents`` nearest agents [N, T, 5] with mask and class,
+    the ego's history [T, 5], its route one-hot [3] and its goal point [2], all in the ego's frame).
+    Observations are taken on the 2 Hz history grid when ``policy_hz`` is 2 (the default).
+
+    **Rewards** (each term in ``info["reward_<term>"]``): ``progress`` = 0.05 per metre along the
+    route, ``arrival`` = +5 once ``arrival_distance_m`` past the junction, ``collision`` = -10,
+    ``offroad`` = -10, ``comfort`` = -0.002 x integral of squared (longitudinal, lateral)
+    acceleration.
+
+    **Info** (numbers only, so vector and TorchRL wrappers can stack it): the reward terms,
+    ``progress_m``, ``speed_mps``, ``collided``, ``offroad``, ``arrived`` and ``route`` (index into
+    ``envs.layout.TURN_NAMES``: 0 left, 1 straight, 2 right).
+
+    **Episode end**: *terminated* on a collision (a pymunk contact with any agent), going off-road
+    (a corner more than ``offroad_tolerance_m`` outside the drivable area) or arrival; *truncated*
+    after ``max_episode_s``. Stepping a finished episode raises ``RuntimeError``.
+
+    **Arguments**: every field of :class:`IntersectionConfig`, as keywords (``world`` as a dict of
+    :class:`envs.config.WorldConfig` fields); unknown keys raise ``ValueError``.
+
+    **Version history**: v0: initial release.
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 2}
+
+    def __init__(self, render_mode: str | None = None, **config: Any):
+        self.config = cfg = IntersectionConfig.from_dict(config)
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or None, got {render_mode!r}")
+        self.render_mode = render_mode
+        self.metadata = {**self.metadata, "render_fps": cfg.policy_hz}
+        if cfg.action_mode == "continuous":
+            lo, hi = cfg.accel_range
+            self.action_space = spaces.Box(np.array([lo, -STEER_MAX], np.float32),
+                                           np.array([hi, STEER_MAX], np.float32))
+        else:
+            self.action_space = spaces.Discrete(len(cfg.discrete_accels))
+        self.observation_space = observation_space(cfg.world, cfg.max_agents, cfg.observe_raster)
+        self.world: World | None = None
+        self._learner = Learner(cfg)
+        self._renderer = None
+        self._finished = True
+        self._episodes = 0
+
+    # --------------------------------------------------------------------------------------------
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        fresh = seed is not None or self.world is None or self._episodes >= self.config.episodes_per_world
+        if fresh:
+            world_seed = int(self.np_random.integers(2**31 - 1))
+            if self.world is None:
+                self.world = World(self.config.world, seed=world_seed)
+            else:
+                self.world.reset(seed=world_seed)
+            self._renderer = None
+            self._episodes = 0
+        self._episodes += 1
+        self._learner.spawn(self.world, self.np_random)
+        self._align_to_sample()
+        self._finished = False
+        self._elapsed = 0.0
+        obs = self._observe()
+        return obs, self._learner.reset_info()
+
+    def _align_to_sample(self) -> None:
+        """Step (with the ego coasting under its controller) until the next 2 Hz sample."""
+        w = self.world
+        k = (-w.step_count) % w.config.steps_per_sample
+        if k == 0 and w.hist_id[w.hist_ptr, self._learner.slot] == w.agent_id[self._learner.slot]:
+            return
+        w.command(self._learner.slot, 0.0, 0.0)
+        w.step(k if k else w.config.steps_per_sample)
+        self._learner.s_prev = float(w.s[self._learner.slot])
+        self._learner.n_contacts = len(w.contacts)
+
+    def step(self, action):
+        if self._finished:
+            raise RuntimeError("step() called on a finished episode: call reset() first")
+        cfg, w, ego = self.config, self.world, self._learner
+        ego.command(w, action)
+        w.step(cfg.steps_per_action)
+        dt = cfg.steps_per_action * cfg.world.dt
+        self._elapsed += dt
+        reward, terminated, info = ego.evaluate(w, dt)
+        truncated = not terminated and self._elapsed >= cfg.max_episode_s - 1e-9
+        obs = self._observe()
+        if terminated or truncated:
+            self._finished = True
+        return obs, reward, terminated, truncated, info
+
+    def _observe(self) -> dict[str, np.ndarray]:
+        return build_observation(self.world, self._learner.slot, self.config.max_agents, self.config.observe_raster)
+
+    def render(self):
+        if self.render_mode != "rgb_array" or self.world is None:
+            return None
+        if self._renderer is None:
+            from .render import FrameRenderer
+
+            self._renderer = FrameRenderer(self.world)
+        slot = self._learner.slot if self.world.active[self._learner.slot] else None
+        return self._renderer.render(highlight=slot, route_of=slot)
+
+    def close(self) -> None:
+        self._renderer = None

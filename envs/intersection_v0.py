@@ -1,0 +1,154 @@
+"""PettingZoo environment ``jam/intersection-v0``: several learning vehicles cross the junction
+among scripted traffic and pedestrians.
+
+Module conventions of PettingZoo: :func:`parallel_env` builds the native :class:`raw_env`
+(a ``ParallelEnv``: physics steps once per joint action, never once per agent), :func:`env` its AEC
+version through ``parallel_to_aec``.
+
+Each agent ``vehicle_<i>`` observes, acts and is rewarded exactly as the ego of
+:class:`envs.intersection_env.IntersectionEnv` (same spaces, reward terms and termination rules);
+an agent whose episode terminated leaves the world and ``agents``. All are truncated together after
+``max_episode_s``. Arguments: the fields of :class:`MultiIntersectionConfig`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from gymnasium import spaces
+from pettingzoo import ParallelEnv
+from pettingzoo.utils.conversions import parallel_to_aec
+
+from .intersection_env import IntersectionConfig, Learner
+from .observations import build_observation, observation_space
+from .world import STEER_MAX, World
+
+__all__ = ["MultiIntersectionConfig", "raw_env", "parallel_env", "env"]
+
+
+@dataclass(frozen=True)
+class MultiIntersectionConfig(IntersectionConfig):
+    """:class:`IntersectionConfig` plus the number of learning vehicles."""
+
+    num_agents: int = 2
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        self._int_range("num_agents", 1, self.world.traffic.max_vehicles)
+
+
+class raw_env(ParallelEnv):  # noqa: N801  (PettingZoo's module convention)
+    metadata = {"name": "jam/intersection-v0", "render_modes": ["rgb_array"], "render_fps": 2,
+                "is_parallelizable": True}
+
+    def __init__(self, render_mode: str | None = None, **config: Any):
+        self.config = cfg = MultiIntersectionConfig.from_dict(config)
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or None, got {render_mode!r}")
+        self.render_mode = render_mode
+        self.metadata = {**self.metadata, "render_fps": cfg.policy_hz}
+        self.possible_agents = [f"vehicle_{i}" for i in range(cfg.num_agents)]
+        self.agents: list[str] = []
+        obs_space = observation_space(cfg.world, cfg.max_agents, cfg.observe_raster)
+        if cfg.action_mode == "continuous":
+            lo, hi = cfg.accel_range
+            act_space = spaces.Box(np.array([lo, -STEER_MAX], np.float32), np.array([hi, STEER_MAX], np.float32))
+        else:
+            act_space = spaces.Discrete(len(cfg.discrete_accels))
+        # cached: observation_space(agent) returns the same object every call
+        self._obs_spaces = {a: obs_space for a in self.possible_agents}
+        self._act_spaces = {a: act_space for a in self.possible_agents}
+        self._learners = {a: Learner(cfg) for a in self.possible_agents}
+        self.world: World | None = None
+        self._renderer = None
+        self._rng = np.random.default_rng()
+
+    def observation_space(self, agent: str) -> spaces.Space:
+        return self._obs_spaces[agent]
+
+    def action_space(self, agent: str) -> spaces.Space:
+        return self._act_spaces[agent]
+
+    def reset(self, seed: int | None = None, options: dict | None = None):
+        if seed is not None:
+            self._rng = np.random.default_rng(seed)
+        world_seed = int(self._rng.integers(2**31 - 1))
+        if self.world is None:
+            self.world = World(self.config.world, seed=world_seed)
+        else:
+            self.world.reset(seed=world_seed)
+        self._renderer = None
+        for a in self.possible_agents:
+            self._learners[a].spawn(self.world, self._rng)
+        self.agents = list(self.possible_agents)
+        self._align_to_sample()
+        self._elapsed = 0.0
+        obs = {a: self._observe(a) for a in self.agents}
+        infos = {a: self._learners[a].reset_info() for a in self.agents}
+        return obs, infos
+
+    def _align_to_sample(self) -> None:
+        w = self.world
+        k = (-w.step_count) % w.config.steps_per_sample
+        for a in self.agents:
+            w.command(self._learners[a].slot, 0.0, 0.0)
+        w.step(k if k else w.config.steps_per_sample)
+        for a in self.agents:
+            ln = self._learners[a]
+            ln.s_prev = float(w.s[ln.slot])
+            ln.n_contacts = len(w.contacts)
+
+    def step(self, actions: dict[str, Any]):
+        if not self.agents:
+            raise RuntimeError("step() called with no live agents: call reset() first")
+        missing = [a for a in self.agents if a not in actions]
+        extra = [a for a in actions if a not in self.agents]
+        if missing or extra:
+            raise ValueError(f"actions must cover exactly the live agents {self.agents}: "
+                             f"missing {missing}, not live {extra}")
+        cfg, w = self.config, self.world
+        for a in self.agents:
+            self._learners[a].command(w, actions[a])
+        w.step(cfg.steps_per_action)
+        dt = cfg.steps_per_action * cfg.world.dt
+        self._elapsed += dt
+        truncate = self._elapsed >= cfg.max_episode_s - 1e-9
+        rewards, terms, truncs, infos, obs = {}, {}, {}, {}, {}
+        for a in self.agents:
+            r, done, info = self._learners[a].evaluate(w, dt)
+            rewards[a], terms[a], infos[a] = r, done, info
+            truncs[a] = truncate and not done
+            obs[a] = self._observe(a)
+        for a in list(self.agents):
+            if terms[a] or truncs[a]:
+                self.agents.remove(a)
+                w.remove(self._learners[a].slot)  # out of the way of the others
+        return obs, rewards, terms, truncs, infos
+
+    def _observe(self, agent: str) -> dict[str, np.ndarray]:
+        return build_observation(self.world, self._learners[agent].slot, self.config.max_agents,
+                                 self.config.observe_raster)
+
+    def render(self):
+        if self.render_mode != "rgb_array" or self.world is None:
+            return None
+        if self._renderer is None:
+            from .render import FrameRenderer
+
+            self._renderer = FrameRenderer(self.world)
+        return self._renderer.render()
+
+    def close(self) -> None:
+        self._renderer = None
+
+
+def parallel_env(**config: Any) -> raw_env:
+    """The native ParallelEnv."""
+    return raw_env(**config)
+
+
+def env(**config: Any):
+    """The AEC version (``parallel_to_aec`` of :func:`parallel_env`)."""
+    return parallel_to_aec(parallel_env(**config))

@@ -487,6 +487,18 @@ class Rasterizer:
             raise ValueError(f"out must be a C-contiguous uint8 array of shape {self._out_shape}, got "
                              f"{getattr(out, 'dtype', type(out).__name__)} {getattr(out, 'shape', '')}")
 
+        return self._render(ox, oy, h, xy, hh, valid, ln, wd, ch, int(target), out)
+
+    def render_trusted(self, origin, heading: float, hist_xy, hist_heading, hist_valid, length, width, cls,
+                       target: int, out: np.ndarray) -> np.ndarray:
+        """:meth:`render` without the argument checks, for callers whose arrays are known good
+        (C-contiguous float64 ``hist_xy``/``hist_heading``/``length``/``width``, bool ``hist_valid``,
+        integer ``cls`` in 0..3, a preallocated ``out``), such as :meth:`envs.world.World.raster`."""
+        return self._render(float(origin[0]), float(origin[1]), float(heading), hist_xy, hist_heading, hist_valid,
+                            length, width, _CLASS_CHANNEL[cls], int(target), out)
+
+    def _render(self, ox, oy, h, xy, hh, valid, ln, wd, ch, target, out) -> np.ndarray:
+        T = xy.shape[0]
         # static layers: two 3-channel warps, de-interleaved straight into out[c] (positional
         # arguments: cv2's keyword parsing costs ~6 us a call)
         M = self._warp_matrix(ox, oy, h)

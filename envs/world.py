@@ -40,6 +40,7 @@ from .config import (
 )
 from .geometry import world_to_target
 from .layout import Layout, sample_layout
+from .raster import CHANNELS as RASTER_CHANNELS
 from .signals import PED_WALK, VEH_GREEN, VEH_YELLOW, SignalPlan
 
 __all__ = ["World", "STATE_FIELDS"]
@@ -270,6 +271,7 @@ class World:
         L = self.layout
         crossing = float(L.cross_length[L.cross_drawn].max()) + 2.0
         self.signals = SignalPlan(L.config, crossing, offset_s=float(self.rng.uniform(0, 1e4)))
+        self._raster_phase = None  # signal phase drawn in the rasterizer's layers
         self._decide_every = cfg.steps_per_decision
         self._decide_dt = cfg.steps_per_decision * cfg.dt
         self._control_every = cfg.steps_per_control
@@ -411,13 +413,13 @@ class World:
                 self._arrive_pedestrian(int(j - k))
 
     def _arrive_vehicle(self, a: int) -> None:
-        tc, rng = self.config.traffic, self.rng
-        u = rng.random(4)
+        u = self.rng.random(4).tolist()
         routes, cdf = self._arm_route_cdf[a]
         route = int(routes[min(bisect.bisect_right(cdf, u[0]), len(routes) - 1)])
         c = min(bisect.bisect_right(self._class_cdf, u[1]), 2)
         style = min(bisect.bisect_right(self._style_cdf, u[2]), 2)
-        noise = float(np.clip(rng.normal(0.0, tc.speed_noise), -0.3, 0.3))
+        # desired-speed noise: uniform with standard deviation speed_noise
+        noise = self.config.traffic.speed_noise * math.sqrt(3.0) * (2.0 * u[3] - 1.0)
         self.spawn_vehicle(route, cls=c, style=style, speed_noise=noise)
 
     def spawn_vehicle(self, route: int, cls: int = 0, style: int = 1, speed_noise: float = 0.0,
@@ -432,8 +434,8 @@ class World:
         length, width = VEHICLE_CLASSES[cls][1:3]
         s_c = length / 2 if s is None else float(s)
         if s is None:  # cheap test first: the entry of this lane must be clear
-            same = self._v_lane == self._route_lane[route]
-            if (same & (self.s[: self.V] - self.length[: self.V] * 0.5 < length + 4.0)).any():
+            rear = self.s[: self.V] - self.length[: self.V] * 0.5
+            if (rear[self._v_lane == self._route_lane[route]] < length + 4.0).any():
                 return -1
         free = np.flatnonzero(~self.active[: self.V])
         if len(free) == 0:
@@ -943,16 +945,26 @@ class World:
             from .raster import Rasterizer
 
             self._raster = Rasterizer(self.layout, self.config.raster)
+            self._raster_phase = None
         return self._raster
 
     def raster(self, slot: int, out: np.ndarray | None = None) -> np.ndarray:
         """BEV raster [C, H, W] uint8 of ``slot``'s interaction space at the latest sample."""
         origin, heading = self.target_pose(slot)
         r = self.rasterizer
-        r.set_signals(*self._sig_at_sample())
+        phase = self.signals.phase(max(self.hist_time[self.hist_ptr] - 1e-9, 0.0))
+        if phase != self._raster_phase:  # the signal layers change only with the phase
+            r.set_signals(*self._sig_at_sample())
+            self._raster_phase = phase
         h = self.history_world()
-        return r.render(origin, heading, h["xy"], h["heading"], h["valid"], self.length, self.width, self.cls,
-                        target=slot, out=out)
+        shape = (len(RASTER_CHANNELS), r.height, r.width)
+        if out is None:
+            out = np.empty(shape, np.uint8)
+        elif out.shape != shape or out.dtype != np.uint8 or not out.flags.c_contiguous:
+            raise ValueError(f"out must be a C-contiguous uint8 array of shape {shape}")
+        # the world's own arrays are of the right kinds: skip the rasterizer's argument checks
+        return r.render_trusted(origin, heading, h["xy"], h["heading"], h["valid"], self.length, self.width, self.cls,
+                                slot, out)
 
     def footprint(self, slot: int) -> np.ndarray:
         """World corners [4, 2] of an agent's box (front-left, front-right, rear-right, rear-left)."""

@@ -109,10 +109,11 @@ class Learner:
         self.agent_id = -1
         self.done = False
 
-    def spawn(self, world: World, rng: np.random.Generator) -> None:
+    def spawn(self, world: World, rng: np.random.Generator, fresh: bool) -> None:
+        """Place the vehicle; in a running world (not ``fresh``) the previous one is removed first."""
         cfg = self.cfg
         L = world.layout
-        if self.slot >= 0 and world.active[self.slot] and world.agent_id[self.slot] == self.agent_id:
+        if not fresh and self.slot >= 0 and world.active[self.slot] and world.agent_id[self.slot] == self.agent_id:
             world.remove(self.slot)  # the previous episode's vehicle
         self.slot = -1
         routes = np.arange(len(L.veh))
@@ -277,7 +278,7 @@ class IntersectionEnv(gym.Env):
             self._renderer = None
             self._episodes = 0
         self._episodes += 1
-        self._learner.spawn(self.world, self.np_random)
+        self._learner.spawn(self.world, self.np_random, fresh)
         self._align_to_sample()
         self._finished = False
         self._elapsed = 0.0

@@ -81,7 +81,7 @@ class raw_env(ParallelEnv):  # noqa: N801  (PettingZoo's module convention)
             self.world.reset(seed=world_seed)
         self._renderer = None
         for a in self.possible_agents:
-            self._learners[a].spawn(self.world, self._rng)
+            self._learners[a].spawn(self.world, self._rng, fresh=True)
         self.agents = list(self.possible_agents)
         self._align_to_sample()
         self._elapsed = 0.0

@@ -209,7 +209,7 @@ def test_torchrl_wrappers_pass_check_env_specs():
 def test_record_video_writes_a_decodable_mp4(tmp_path):
     from gymnasium.wrappers import RecordVideo
 
-    env = RecordVideo(IntersectionEnv(render_mode="rgb_array", **{**FAST, "max_episode_s": 5.0}), str(tmp_path),
+    env = RecordVideo(IntersectionEnv(render_mode="rgb_array", **{**FAST, "max_episode_s": 5.0}), str(tmp_path / "v"),
                       episode_trigger=lambda e: True, disable_logger=True)
     env.reset(seed=0)
     done = False
@@ -217,7 +217,7 @@ def test_record_video_writes_a_decodable_mp4(tmp_path):
         _, _, term, trunc, _ = env.step(env.action_space.sample())
         done = term or trunc
     env.close()
-    files = list(tmp_path.glob("*.mp4"))
+    files = list((tmp_path / "v").glob("*.mp4"))
     assert files, "no video written"
     cap = cv2.VideoCapture(str(files[0]))
     ok, frame = cap.read()
@@ -234,3 +234,19 @@ def test_render_does_not_change_observations():
     assert frame.ndim == 3 and frame.dtype == np.uint8
     for k in oa:
         np.testing.assert_array_equal(oa[k], ob[k])
+
+
+def test_reset_sequence_is_independent_of_earlier_episodes():
+    """reset(seed) then reset() gives the same observations whatever ran before (check_env's
+    determinism check, made deterministic: a stale ego slot must never remove a scripted vehicle)."""
+    used = IntersectionEnv(**FAST)
+    used.reset(seed=11)
+    for _ in range(7):
+        used.step(np.array([2.0, 0.1]))
+    fresh = IntersectionEnv(**FAST)
+    for env in (used, fresh):
+        env.reset(seed=5)
+    o_used, o_fresh = used.reset()[0], fresh.reset()[0]
+    for k in o_used:
+        np.testing.assert_array_equal(o_used[k], o_fresh[k], err_msg=k)
+    np.testing.assert_array_equal(used.world.state_arrays()["pos"], fresh.world.state_arrays()["pos"])

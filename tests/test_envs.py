@@ -242,7 +242,9 @@ def test_reset_sequence_is_independent_of_earlier_episodes():
     used = IntersectionEnv(**FAST)
     used.reset(seed=11)
     for _ in range(7):
-        used.step(np.array([2.0, 0.1]))
+        *_, term, trunc, _ = used.step(np.array([2.0, 0.1]))
+        if term or trunc:
+            break
     fresh = IntersectionEnv(**FAST)
     for env in (used, fresh):
         env.reset(seed=5)

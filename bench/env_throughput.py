@@ -44,8 +44,8 @@ def run_blocks(env, steps: int, blocks: int, sim_dt: float) -> tuple[float, floa
     return med, med * sim_dt
 
 
-def ours(steps: int, blocks: int) -> dict:
-    env = gym.make("jam/Intersection-v0")
+def ours(steps: int, blocks: int, **config) -> dict:
+    env = gym.make("jam/Intersection-v0", **config)
     sim_dt = 1.0 / env.unwrapped.config.policy_hz
     sps, sim = run_blocks(env, steps, blocks, sim_dt)
     env.close()
@@ -104,6 +104,13 @@ def main() -> None:
         print(f"highway-env intersection-v0: {other['highway_env_steps_per_second']:.1f} steps/s = "
               f"{other['highway_env_sim_seconds_per_wall_second']:.1f} simulated s per wall s")
         print(f"ratio (simulated s per wall s, ours / theirs): {result['ratio_vs_highway_env']:.1f}")
+        # the same measure with our policy at highway-env's default rate (1 action per simulated s)
+        one = ours(50 if args.quick else 150, blocks, policy_hz=1.0)
+        result["sim_seconds_per_wall_second_policy_1hz"] = one["sim_seconds_per_wall_second"]
+        result["ratio_vs_highway_env_policy_1hz"] = one["sim_seconds_per_wall_second"] / other[
+            "highway_env_sim_seconds_per_wall_second"]
+        print(f"with policy_hz=1 (highway-env's policy rate): {one['sim_seconds_per_wall_second']:.0f} simulated s "
+              f"per wall s, ratio {result['ratio_vs_highway_env_policy_1hz']:.1f}")
     vec = ours_async(50 if args.quick else 200, blocks)
     result.update(vec)
     print(f"make_vec async x2: {vec['async2_env_steps_per_second']:.0f} env steps/s = "

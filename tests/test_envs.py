@@ -252,3 +252,25 @@ def test_reset_sequence_is_independent_of_earlier_episodes():
     for k in o_used:
         np.testing.assert_array_equal(o_used[k], o_fresh[k], err_msg=k)
     np.testing.assert_array_equal(used.world.state_arrays()["pos"], fresh.world.state_arrays()["pos"])
+
+
+def _make_torchrl_gym():
+    from torchrl.envs import GymWrapper
+
+    return GymWrapper(IntersectionEnv(**FAST))
+
+
+def _make_torchrl_pz():
+    from torchrl.envs import PettingZooWrapper
+
+    return PettingZooWrapper(intersection_v0.parallel_env(num_agents=2, **FAST), use_mask=True)
+
+
+def test_torchrl_parallel_env_with_both_wrappers():
+    from torchrl.envs import ParallelEnv
+
+    for make in (_make_torchrl_gym, _make_torchrl_pz):
+        penv = ParallelEnv(2, make)
+        td = penv.rollout(3, break_when_any_done=False)
+        assert td.batch_size[:2] == (2, 3)
+        penv.close()

@@ -399,6 +399,18 @@ class Rasterizer:
         h, w = self._dist.shape
         return self._dist[np.clip(uv[..., 1], 0, h - 1), np.clip(uv[..., 0], 0, w - 1)]
 
+    def max_distance_at(self, points: list) -> float:
+        """Largest :meth:`distance_at` over a few world points given as [(x, y), ...] (plain Python:
+        for four box corners this is several times faster than the array path)."""
+        dist, m = self._dist, self.mpp
+        h, w = dist.shape
+        best = 0.0
+        for x, y in points:
+            u = min(max(int(round((x - self._xmin) / m - 0.5)), 0), w - 1)
+            v = min(max(int(round((self._ymax - y) / m - 0.5)), 0), h - 1)
+            best = max(best, float(dist[v, u]))
+        return best
+
     def pixel_to_world(self, colrow, origin, heading) -> np.ndarray:
         """Inverse of :meth:`world_to_pixel`: raster (col, row) [..., 2] -> world points [..., 2]."""
         ox, oy, h = self._frame(origin, heading)

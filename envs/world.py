@@ -821,7 +821,7 @@ class World:
         w_lim = v_new * self._steer_c
         w = np.minimum(np.maximum(w, -w_lim), w_lim)
         if self._n_external:
-            steer = np.clip(self.ext_steer, -STEER_MAX, STEER_MAX)
+            steer = np.minimum(np.maximum(self.ext_steer, -STEER_MAX), STEER_MAX)
             manual = self.external & ~self.ext_auto_steer
             w = np.where(manual, v_new * np.tan(steer) * self._steer_c / math.tan(STEER_MAX), w)
         self.speed[:V] = v_new
@@ -914,22 +914,26 @@ class World:
         rc = self.config.raster
         ahead, behind, side = extents if extents is not None else (rc.ahead_m, rc.behind_m, rc.side_m)
         h = self.history_world()
-        xy_t = world_to_target(h["xy"], origin, heading)  # [T, A, 2]
-        state = np.concatenate((xy_t, h["state"]), axis=-1).astype(np.float32)
         valid = h["valid"]
-        cur = xy_t[-1]
+        # who is in the interaction space at the prediction time; then only those are transformed
+        cur = world_to_target(h["xy"][-1], origin, heading)  # [A, 2]
         inside = valid[-1] & (np.abs(cur[:, 0]) <= side) & (cur[:, 1] <= ahead) & (cur[:, 1] >= -behind)
         inside[slot] = False
         idx = np.flatnonzero(inside)
         idx = idx[np.argsort(np.hypot(cur[idx, 0], cur[idx, 1]), kind="stable")]
         if max_agents is not None:
             idx = idx[:max_agents]
-        st = np.where(valid[..., None], state, 0.0).astype(np.float32)
+        sel = np.concatenate(([slot], idx))
+        st = np.empty((len(sel), valid.shape[0], 5), np.float32)  # [1 + N, T, 5]
+        st[..., :2] = world_to_target(h["xy"][:, sel], origin, heading).transpose(1, 0, 2)
+        st[..., 2:] = h["state"][:, sel].transpose(1, 0, 2)
+        vsel = valid[:, sel].T  # [1 + N, T]
+        st[~vsel] = 0.0
         return {
-            "target": st[:, slot],
-            "target_valid": valid[:, slot].copy(),
-            "neighbours": st[:, idx].transpose(1, 0, 2).copy(),
-            "neighbour_valid": valid[:, idx].T.copy(),
+            "target": st[0],
+            "target_valid": vsel[0].copy(),
+            "neighbours": st[1:],
+            "neighbour_valid": vsel[1:].copy(),
             "neighbour_cls": self.cls[idx].copy(),
             "neighbour_id": self.agent_id[idx].copy(),
             "neighbour_slot": idx,
@@ -978,7 +982,7 @@ class World:
 
     def offroad_distance(self, slot: int) -> float:
         """How far (m) the farthest corner of an agent's box lies outside the drivable area (0 if on it)."""
-        return float(self.rasterizer.distance_at(self.footprint(slot)).max())
+        return self.rasterizer.max_distance_at(self.footprint(slot).tolist())
 
     def _sig_at_sample(self):
         t = self.hist_time[self.hist_ptr] - 1e-9

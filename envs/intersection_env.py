@@ -15,7 +15,7 @@ from .layout import TURN_NAMES
 from .observations import build_observation, observation_space
 from .world import STEER_MAX, World
 
-__all__ = ["IntersectionConfig", "IntersectionEnv", "Learner"]
+__all__ = ["IntersectionConfig", "IntersectionEnv", "Learner", "action_space"]
 
 ROUTES = ("random", *TURN_NAMES)
 REWARD_TERMS = ("progress", "arrival", "collision", "offroad", "comfort")
@@ -98,6 +98,20 @@ class IntersectionConfig(ConfigBase):
     @property
     def steps_per_action(self) -> int:
         return int(round(1.0 / (self.policy_hz * self.world.dt)))
+
+
+def action_space(cfg: IntersectionConfig) -> spaces.Space:
+    """One vehicle's action space (shared by the Gymnasium and PettingZoo environments)."""
+    if cfg.action_mode == "continuous":
+        lo, hi = cfg.accel_range
+        return spaces.Box(np.array([lo, -STEER_MAX], np.float32), np.array([hi, STEER_MAX], np.float32))
+    return spaces.Discrete(len(cfg.discrete_accels))
+
+
+def check_render_mode(render_mode: str | None, metadata: dict) -> str | None:
+    if render_mode is not None and render_mode not in metadata["render_modes"]:
+        raise ValueError(f"render_mode must be one of {metadata['render_modes']} or None, got {render_mode!r}")
+    return render_mode
 
 
 class Learner:
@@ -248,16 +262,9 @@ class IntersectionEnv(gym.Env):
 
     def __init__(self, render_mode: str | None = None, **config: Any):
         self.config = cfg = IntersectionConfig.from_dict(config)
-        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or None, got {render_mode!r}")
-        self.render_mode = render_mode
+        self.render_mode = check_render_mode(render_mode, self.metadata)
         self.metadata = {**self.metadata, "render_fps": cfg.policy_hz}
-        if cfg.action_mode == "continuous":
-            lo, hi = cfg.accel_range
-            self.action_space = spaces.Box(np.array([lo, -STEER_MAX], np.float32),
-                                           np.array([hi, STEER_MAX], np.float32))
-        else:
-            self.action_space = spaces.Discrete(len(cfg.discrete_accels))
+        self.action_space = action_space(cfg)
         self.observation_space = observation_space(cfg.world, cfg.max_agents, cfg.observe_raster)
         self.world: World | None = None
         self._learner = Learner(cfg)

@@ -21,9 +21,9 @@ from gymnasium import spaces
 from pettingzoo import ParallelEnv
 from pettingzoo.utils.conversions import parallel_to_aec
 
-from .intersection_env import IntersectionConfig, Learner
+from .intersection_env import IntersectionConfig, Learner, action_space, check_render_mode
 from .observations import build_observation, observation_space
-from .world import STEER_MAX, World
+from .world import World
 
 __all__ = ["MultiIntersectionConfig", "raw_env", "parallel_env", "env"]
 
@@ -45,18 +45,12 @@ class raw_env(ParallelEnv):  # noqa: N801  (PettingZoo's module convention)
 
     def __init__(self, render_mode: str | None = None, **config: Any):
         self.config = cfg = MultiIntersectionConfig.from_dict(config)
-        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or None, got {render_mode!r}")
-        self.render_mode = render_mode
+        self.render_mode = check_render_mode(render_mode, self.metadata)
         self.metadata = {**self.metadata, "render_fps": cfg.policy_hz}
         self.possible_agents = [f"vehicle_{i}" for i in range(cfg.num_agents)]
         self.agents: list[str] = []
         obs_space = observation_space(cfg.world, cfg.max_agents, cfg.observe_raster)
-        if cfg.action_mode == "continuous":
-            lo, hi = cfg.accel_range
-            act_space = spaces.Box(np.array([lo, -STEER_MAX], np.float32), np.array([hi, STEER_MAX], np.float32))
-        else:
-            act_space = spaces.Discrete(len(cfg.discrete_accels))
+        act_space = action_space(cfg)
         # cached: observation_space(agent) returns the same object every call
         self._obs_spaces = {a: obs_space for a in self.possible_agents}
         self._act_spaces = {a: act_space for a in self.possible_agents}

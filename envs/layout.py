@@ -30,6 +30,7 @@ VEH_DS = 0.5
 PED_DS = 0.25
 EXTENSION_M = 40.0  # straight run past a path's end, so look-ahead never falls off the table
 JAYWALK_FRACTIONS = (0.45, 0.75)
+KERB_M = 0.8  # pedestrian paths meet the road this far outside its edge (room for their lateral offset)
 MAX_VEHICLE_LENGTH_M = max(c[1] for c in VEHICLE_CLASSES)
 #: roads and sidewalks are drawn this far past the arm ends, so a vehicle that is leaving (it
 #: disappears once its rear passes the end) is on road over its whole length
@@ -387,8 +388,8 @@ class Layout:
                 start = side_pt(a, a.r_end - 1.0, side)
                 near = side_pt(a, rc, side)
                 # (A) cross this arm at its crosswalk, walk out on the far side
-                paths.append([start, near, a.point(rc, side * (a.half_width + 0.4)),
-                              a.point(rc, -side * (a.half_width + 0.4)), side_pt(a, rc, -side),
+                paths.append([start, near, a.point(rc, side * (a.half_width + KERB_M)),
+                              a.point(rc, -side * (a.half_width + KERB_M)), side_pt(a, rc, -side),
                               side_pt(a, a.r_end - 1.0, -side)])
                 crossing_of.append(a.index), jay.append(False)
                 # (B)/(C) round the corner to the neighbour on this side
@@ -397,16 +398,16 @@ class Layout:
                 corner = [near, side_pt(a, a.r0, side, 0.75), side_pt(b, b.r0, -side, 0.75), side_pt(b, rcb, -side)]
                 paths.append([start, *corner, side_pt(b, b.r_end - 1.0, -side)])
                 crossing_of.append(-1), jay.append(False)
-                paths.append([start, *corner, b.point(rcb, -side * (b.half_width + 0.4)),
-                              b.point(rcb, side * (b.half_width + 0.4)), side_pt(b, rcb, side),
+                paths.append([start, *corner, b.point(rcb, -side * (b.half_width + KERB_M)),
+                              b.point(rcb, side * (b.half_width + KERB_M)), side_pt(b, rcb, side),
                               side_pt(b, b.r_end - 1.0, side)])
                 crossing_of.append(b.index), jay.append(False)
                 # jaywalkers: cross mid-block, walk back out
                 for f_i in range(len(JAYWALK_FRACTIONS)):
                     c = k + len(JAYWALK_FRACTIONS) * a.index + f_i
                     rj = self.cross_center[c]
-                    paths.append([start, side_pt(a, rj, side), a.point(rj, side * (a.half_width + 0.4)),
-                                  a.point(rj, -side * (a.half_width + 0.4)), side_pt(a, rj, -side),
+                    paths.append([start, side_pt(a, rj, side), a.point(rj, side * (a.half_width + KERB_M)),
+                                  a.point(rj, -side * (a.half_width + KERB_M)), side_pt(a, rj, -side),
                                   side_pt(a, a.r_end - 1.0, -side)])
                     crossing_of.append(c), jay.append(True)
         smooth = [chaikin(np.asarray(p), 3) for p in paths]
@@ -457,16 +458,26 @@ class Layout:
         r0, r1 = a.r0 - 0.5, a.r_end + ROAD_OVERRUN_M
         return np.array([a.point(r0, -W), a.point(r1, -W), a.point(r1, W), a.point(r0, W)])
 
-    def sidewalk_polygons(self) -> list[np.ndarray]:
+    def sidewalk_strips(self) -> list[np.ndarray]:
+        """The sidewalks along the arms (both sides, from the mouth out). They bound the drivable
+        area: connector sweeps never reach over them."""
         sw = self.config.sidewalk_width_m
         polys = []
+        for a in self.arms:
+            W = a.half_width
+            r1 = a.r_end + ROAD_OVERRUN_M
+            for side in (1, -1):
+                polys.append(np.array([a.point(a.r0, side * W), a.point(r1, side * W),
+                                       a.point(r1, side * (W + sw)), a.point(a.r0, side * (W + sw))]))
+        return polys
+
+    def sidewalk_polygons(self) -> list[np.ndarray]:
+        """The arm sidewalks and the corner walkways between neighbouring arms."""
+        sw = self.config.sidewalk_width_m
+        polys = self.sidewalk_strips()
         k = len(self.arms)
         for a in self.arms:
             W = a.half_width
-            for side in (1, -1):
-                r1 = a.r_end + ROAD_OVERRUN_M
-                polys.append(np.array([a.point(a.r0, side * W), a.point(r1, side * W),
-                                       a.point(r1, side * (W + sw)), a.point(a.r0, side * (W + sw))]))
             b = self.arms[(a.index + 1) % k]
             polys.append(np.array([a.point(a.r0, W), a.point(a.r0, W + sw),
                                    b.point(b.r0, -(b.half_width + sw)), b.point(b.r0, -b.half_width)]))

@@ -294,6 +294,8 @@ class Rasterizer:
         for c, width in lay.connector_sweeps:
             px = max(1, int(round(width / fine_mpp)))
             cv2.polylines(fine, [self._wfix(c, scale)], False, 255, px, cv2.LINE_8, SHIFT)
+        for poly in lay.sidewalk_strips():  # kerbs bound the sweeps
+            cv2.fillPoly(fine, [self._wfix(poly, scale)], 0, cv2.LINE_8, SHIFT)
         off = (fine == 0).astype(np.uint8)
         dist = cv2.distanceTransform(off, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
         dist = np.where(off > 0, (dist - 0.5) * fine_mpp, 0.0).astype(np.float32)

@@ -63,6 +63,8 @@ class FrameRenderer:
         cv2.fillPoly(img, road, ROAD, cv2.LINE_AA, 4)
         for c, width in L.connector_sweeps:
             cv2.polylines(img, [self.px(c)], False, ROAD, max(1, int(round(width / self.mpp))), cv2.LINE_AA, 4)
+        for poly in L.sidewalk_strips():  # kerbs bound the sweeps
+            cv2.fillPoly(img, [self.px(poly)], SIDEWALK, cv2.LINE_AA, 4)
         # crosswalk stripes
         for c in np.flatnonzero(L.cross_drawn):
             a = L.arms[L.cross_arm[c]]

@@ -52,6 +52,33 @@ STEER_MAX = 0.6  # rad
 PED_SAFE_DECEL = 2.5  # a pedestrian steps out only if approaching vehicles can stop at this decel
 
 
+def _shapes_overlap(a: pymunk.Shape, b: pymunk.Shape) -> bool:
+    """Exact overlap test of a box (vehicle) with a box or a circle (pedestrian), by separating axes."""
+
+    def corners(sh):
+        return [sh.body.local_to_world(v) for v in sh.get_vertices()]
+
+    pa = corners(a)
+    if isinstance(b, pymunk.Circle):
+        c = b.body.position
+        # distance from the circle's centre to the box, in the box's frame
+        loc = a.body.world_to_local(c)
+        vs = a.get_vertices()
+        hx, hy = max(v.x for v in vs), max(v.y for v in vs)
+        dx, dy = max(abs(loc.x) - hx, 0.0), max(abs(loc.y) - hy, 0.0)
+        return dx * dx + dy * dy < b.radius * b.radius
+    pb_ = corners(b)
+    for poly in (pa, pb_):
+        for k in range(2):
+            e = poly[k + 1] - poly[k]
+            n = (-e.y, e.x)
+            sa = [p.x * n[0] + p.y * n[1] for p in pa]
+            sb = [p.x * n[0] + p.y * n[1] for p in pb_]
+            if max(sa) <= min(sb) or max(sb) <= min(sa):
+                return False
+    return True
+
+
 class _FlatTable:
     """A :class:`PathTable` flattened to [P * S, ...] so per-slot lookups are one ``take``."""
 
@@ -192,8 +219,11 @@ class World:
             self.bodies.append(b)
             self.shapes.append(sh)
         self._shape_class = np.zeros(self.V, np.int8)
-        self.space.on_collision(COLL_VEHICLE, COLL_VEHICLE, begin=self._on_contact)
-        self.space.on_collision(COLL_VEHICLE, COLL_PEDESTRIAN, begin=self._on_contact)
+        # pre_solve runs every step while pymunk finds two shapes touching; a contact is recorded
+        # once per touching spell (until separate), after an exact check (see _on_touch)
+        for b in (COLL_VEHICLE, COLL_PEDESTRIAN):
+            self.space.on_collision(COLL_VEHICLE, b, pre_solve=self._on_touch, separate=self._on_separate)
+        self._touching: set[tuple[int, int]] = set()
         self._vel_flags = pb.BodyFields.VELOCITY | pb.BodyFields.ANGULAR_VELOCITY
         lay = pb.get_body_layout(self._vel_flags)
         assert lay[pb.BodyFields.VELOCITY] == (0, 2) and lay[pb.BodyFields.ANGULAR_VELOCITY] == (2, 1)
@@ -241,12 +271,24 @@ class World:
         self.shapes[i] = sh
         self._shape_class[i] = cls
 
-    def _on_contact(self, arbiter, space, data) -> None:
+    def _on_touch(self, arbiter, space, data) -> None:
         a, b = arbiter.shapes
         ia, ib = a.slot, b.slot
+        key = (int(self.agent_id[ia]), int(self.agent_id[ib]))
+        if key in self._touching:
+            return
+        # Chipmunk's polygon test now and then reports a deep contact between two exactly parallel
+        # boxes that are a metre apart (two cars standing side by side at a stop line): confirm it
+        if not _shapes_overlap(a, b):
+            return
+        self._touching.add(key)
         self.collided[ia] = self.collided[ib] = True
         self._any_contact = True
-        self.contacts.append((self.time, int(self.agent_id[ia]), int(self.agent_id[ib]), ia, ib))
+        self.contacts.append((self.time + self.config.dt, key[0], key[1], ia, ib))
+
+    def _on_separate(self, arbiter, space, data) -> None:
+        a, b = arbiter.shapes
+        self._touching.discard((int(self.agent_id[a.slot]), int(self.agent_id[b.slot])))
 
     # ------------------------------------------------------------------------------------------
     def reset(self, seed: int | None = None, layout: LayoutConfig | None = None) -> None:
@@ -287,6 +329,7 @@ class World:
         self.step_count = 0
         self._next_id = 0
         self.contacts: list[tuple] = []
+        self._touching.clear()
         self.committed[:] = False
         for i in range(self.A):
             self._despawn(i)
@@ -573,7 +616,7 @@ class World:
         q = int(options[int(u[1] * len(options))])
         lo, hi = tc.pedestrian_speed_range_mps
         h0, h1 = tc.hesitation_range_s
-        self.spawn_pedestrian(q, lo + (hi - lo) * u[2], h0 + (h1 - h0) * u[3], -0.6 + 1.2 * u[4])
+        self.spawn_pedestrian(q, lo + (hi - lo) * u[2], h0 + (h1 - h0) * u[3], -0.5 + 1.0 * u[4])
 
     def spawn_pedestrian(self, path: int, speed: float, hesitation_s: float = 0.0, offset_m: float = 0.0) -> int:
         """Place a pedestrian at the start of pedestrian path ``path``; -1 if no slot is free or
@@ -789,7 +832,8 @@ class World:
         s_old = self.s[:V]
         elapsed = self.time - self._progress_time
         self._progress_time = self.time
-        idx = ((s_old + v * elapsed) * t.inv_ds + 0.5).astype(np.intp)  # s stays within the table
+        # (clamped: an external vehicle may leave its route, and then its projection is meaningless)
+        idx = np.minimum(np.maximum(((s_old + v * elapsed) * t.inv_ds + 0.5).astype(np.intp), 0), t.S - 1)
         flat = idx + self._base
         d = self.pos[:V] - t.xy.take(flat, axis=0)
         c, sn = t.cos.take(flat), t.sin.take(flat)
@@ -839,7 +883,7 @@ class World:
         pt = self._ptab
         v = self._ped_walk_speed
         s_new = np.minimum(self.s[V:] + v * dt, self._ped_s_hold)
-        k = (s_new * pt.inv_ds + 0.5).astype(np.intp) + self._ped_base  # s stays within the table
+        k = np.minimum((s_new * pt.inv_ds + 0.5).astype(np.intp), pt.S - 1) + self._ped_base
         off = self.ped_offset
         f = self._ped_act_f * (1.0 / dt)
         rec = self._vel_rec

@@ -178,3 +178,31 @@ def test_bad_world_arguments():
     with pytest.raises(ValueError, match="slot"):
         w.agent_histories(w.A + 5)
     assert LayoutConfig(num_arms=3).num_arms == 3
+
+
+def test_exact_overlap_check_of_pymunk_contacts():
+    """The confirmation test behind contact reports: parallel boxes a metre apart do not touch."""
+    import pymunk
+
+    from envs.world import _shapes_overlap
+
+    def box(x, y, angle, size=(4.5, 1.9)):
+        b = pymunk.Body(body_type=pymunk.Body.KINEMATIC)
+        b.position, b.angle = (x, y), angle
+        return pymunk.Poly.create_box(b, size)
+
+    def circle(x, y):
+        b = pymunk.Body(body_type=pymunk.Body.KINEMATIC)
+        b.position = (x, y)
+        return pymunk.Circle(b, 0.3)
+
+    h = -1.2457960248243538  # the case Chipmunk reported as a 5.6 m deep contact
+    c, s = math.cos(h), math.sin(h)
+    truck = box(0.0, 0.0, h, (8.5, 2.5))
+    assert not _shapes_overlap(truck, box(2.0 * c + 3.37 * s, 2.0 * s - 3.37 * c, h))
+    assert _shapes_overlap(truck, box(2.0 * c + 2.0 * s, 2.0 * s - 2.0 * c, h))
+    assert _shapes_overlap(box(0, 0, 0.3), box(1.0, 0.5, 1.2))
+    assert not _shapes_overlap(box(0, 0, 0.0), circle(0.0, 1.3))
+    assert _shapes_overlap(box(0, 0, 0.0), circle(0.0, 1.2))
+    assert _shapes_overlap(box(0, 0, 0.0), circle(2.4, 1.1))  # near the corner, within 0.3 m
+    assert not _shapes_overlap(box(0, 0, 0.0), circle(2.5, 1.2))

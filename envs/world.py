@@ -407,6 +407,7 @@ class World:
         """Free slot ``i``; the controller then leaves it at rest (zero gains)."""
         self.active[i] = False
         self.agent_id[i] = -1
+        self._hist_key = None  # cached histories hold this slot's validity
         self.speed[i] = self.accel[i] = self.yaw_rate[i] = 0.0
         self._s_end[i] = np.inf
         self._park_body(i)

@@ -3,11 +3,11 @@ and PettingZoo (one definition, so the two APIs cannot drift apart)."""
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from gymnasium import spaces
 
-from .geometry import world_to_target
-from .layout import TURN_NAMES
 from .raster import CHANNELS
 
 __all__ = ["observation_space", "build_observation"]
@@ -44,11 +44,13 @@ def observation_space(world_cfg, max_agents: int, with_raster: bool) -> spaces.D
     return spaces.Dict(d)
 
 
-def goal_point(world, slot: int) -> np.ndarray:
+def goal_point(world, slot: int) -> tuple[float, float]:
+    """World point 20 m past the junction exit along the vehicle's route."""
     L = world.layout
-    p = world.path[slot]
-    s_goal = min(L.route_s_mouth_out[p] + 20.0, L.veh.length[p])
-    return L.veh.xy[p, L.veh.index(s_goal)]
+    p = int(world.path[slot])
+    s_goal = min(float(L.route_s_mouth_out[p]) + 20.0, float(L.veh.length[p]))
+    x, y = L.veh.xy[p, int(round(s_goal / L.veh.ds))]
+    return float(x), float(y)
 
 
 def build_observation(world, slot: int, max_agents: int, with_raster: bool) -> dict[str, np.ndarray]:
@@ -63,12 +65,14 @@ def build_observation(world, slot: int, max_agents: int, with_raster: bool) -> d
     cls[:n] = h["neighbour_cls"]
     route = np.zeros(3, np.float32)
     route[int(world.layout.route_turn[world.path[slot]])] = 1.0
-    goal = world_to_target(goal_point(world, slot), h["origin"], h["heading"]).astype(np.float32)
+    gx, gy = goal_point(world, slot)
+    ox, oy = h["origin"]
+    c, s = math.cos(h["heading"]), math.sin(h["heading"])
+    dx, dy = gx - ox, gy - oy  # to the target frame (as geometry.world_to_target, for one point)
+    goal = np.array([dx * s - dy * c, dx * c + dy * s], np.float32)
     obs = {"agents": agents, "agents_mask": mask, "agents_class": cls, "ego": h["target"], "route": route,
            "goal": goal}
     if with_raster:
         obs = {"raster": world.raster(slot), **obs}
     return obs
 
-
-ROUTE_NAMES = TURN_NAMES

@@ -41,6 +41,12 @@ def test_observation_contents():
     n = int(obs["agents_mask"][:, -1].sum())
     assert (obs["agents_class"][:n] >= 0).all() and (obs["agents_class"][n:] == -1).all()
     assert obs["goal"][1] > 0  # the goal lies ahead of the ego at the start
+    from envs.geometry import world_to_target
+    from envs.observations import goal_point
+
+    w, slot = env.world, env._learner.slot
+    np.testing.assert_allclose(obs["goal"], world_to_target(np.array(goal_point(w, slot)), *w.target_pose(slot)),
+                               rtol=1e-6, atol=1e-4)
 
 
 def test_reward_terms_and_episode_end():

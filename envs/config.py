@@ -317,7 +317,7 @@ class WorldConfig(ConfigBase):
     time of 0.5 s; arrivals are drawn at this rate too. Each decision also starts a control period.
     At most control_hz."""
     random_layout: bool = False
-    """Draw a new layout from the seed at every reset (``layout`` is then ignored)."""
+    """Draw a new layout from the seed at every reset (``layout`` must then be left at its default)."""
 
     def __post_init__(self) -> None:
         cn = type(self).__name__
@@ -345,6 +345,9 @@ class WorldConfig(ConfigBase):
                   f"and decision_hz at most control_hz ({self.control_hz:g})")
         if not isinstance(self.random_layout, bool):
             _fail(cn, "random_layout", f"must be a bool, got {self.random_layout!r}")
+        if self.random_layout and self.layout != LayoutConfig():
+            _fail(cn, "layout", "is drawn at random when random_layout is True: leave it at its default "
+                  "(or set random_layout to False)")
 
     @property
     def steps_per_sample(self) -> int:

@@ -27,6 +27,7 @@ from envs import LayoutConfig, RasterConfig, TrafficConfig, WorldConfig
         (WorldConfig, {"dt": 0.0}, "dt"),
         (WorldConfig, {"history_hz": 3.0}, "history_hz"),
         (WorldConfig, {"decision_hz": 3.0}, "decision_hz"),
+        (WorldConfig, {"random_layout": True, "layout": {"num_arms": 3}}, "layout"),
         (WorldConfig, {"decision_hz": 10.0}, "decision_hz"),  # faster than control_hz
     ],
 )

@@ -191,6 +191,13 @@ class LayoutConfig(ConfigBase):
         self._range("speed_limit_mps", 2.0, 40.0)
         self._positive("green_s", "yellow_s", "ped_walk_s", "ped_clearance_speed_mps")
         self._nonneg("all_red_s")
+        # settings that only one kind of junction uses must not be given to the other
+        if self.signalized and self.major_arms is not None:
+            _fail(cn, "major_arms", "applies only to unsignalized junctions (signalized=False)")
+        if not self.signalized:
+            for name in ("green_s", "yellow_s", "all_red_s", "ped_walk_s", "ped_clearance_speed_mps"):
+                if getattr(self, name) != _LAYOUT_DEFAULTS[name]:
+                    _fail(cn, name, "applies only to signalized junctions (signalized=True)")
 
     @property
     def lanes(self) -> tuple[int, ...]:
@@ -198,6 +205,8 @@ class LayoutConfig(ConfigBase):
         lanes = self.lanes_per_direction
         return tuple(lanes) if isinstance(lanes, tuple) else (lanes,) * self.num_arms
 
+
+_LAYOUT_DEFAULTS = {f.name: f.default for f in dataclasses.fields(LayoutConfig)}
 
 #: Driver styles: name -> (desired speed factor, time headway s, max accel m/s^2, comfortable decel
 #: m/s^2, jam distance m, accepted gap s, lateral accel limit m/s^2).

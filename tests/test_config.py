@@ -15,7 +15,9 @@ from envs import LayoutConfig, RasterConfig, TrafficConfig, WorldConfig
         (LayoutConfig, {"arm_angles_deg": (0, 30, 180, 270)}, "arm_angles_deg"),
         (LayoutConfig, {"arm_angles_deg": (0, 90, 180)}, "arm_angles_deg"),  # 4 arms, 3 angles
         (LayoutConfig, {"lane_width_m": -3.5}, "lane_width_m"),
-        (LayoutConfig, {"major_arms": (0, 0)}, "major_arms"),
+        (LayoutConfig, {"major_arms": (0, 0), "signalized": False}, "major_arms"),
+        (LayoutConfig, {"major_arms": (0, 2)}, "major_arms"),  # signalized: no major road
+        (LayoutConfig, {"signalized": False, "green_s": 20.0}, "green_s"),
         (RasterConfig, {"meters_per_pixel": 0.0}, "meters_per_pixel"),
         (RasterConfig, {"meters_per_pixel": -0.5}, "meters_per_pixel"),
         (RasterConfig, {"meters_per_pixel": 0.3}, "ahead_m + behind_m"),  # 50 m is not whole pixels

@@ -29,31 +29,27 @@ Channels (:data:`CHANNELS`, all uint8):
 
 Agent boxes: with ``RasterConfig.fade_history`` history sample ``t`` of ``T`` (oldest first, the
 last is the current one) is drawn with intensity ``round(255 * (t + 1) / T)``, newer over older;
-without it only the current sample, at 255. Boxes are drawn half a pixel smaller per side than their
-size, because cv2 also fills the pixels their outline passes through (without the inset the mean
-drawn area is 1.1-1.4x too large at 0.5 m/px); every box still covers at least one pixel.
+without it only the current sample, at 255. A pixel belongs to a box when its centre lies inside the
+box, so drawn areas are unbiased at any resolution; every box still covers at least one pixel.
 
 Static polygon layers (road, crosswalks, sidewalks, signals) are drawn at a resolution of at most
 0.125 m and sampled at the pixel centres, so kerbs sit where the layout puts them to within 1/16 m
 and the distance to the road is accurate to ~0.1 m at 0.5 m/px.
 
-Performance (2-core development CPU, OpenCV 5.1; medians over 2000 renders of simulator scenes
-with 36 agents and T = 5, about 86 boxes in view, half of them standing still): 0.13-0.20 ms at
-0.5 m/px (the static part 0.05 ms of it) and 0.9-1.0 ms at 0.1 m/px; the spread is the machine's
-run-to-run noise. Thirty moving agents all in view (150 boxes) take ~0.25 ms and ~1.1 ms.
+Performance (2-core development CPU, OpenCV 5.1; ``python bench/sim_throughput.py``, 30 agents in
+the scene, T = 5): ~0.05-0.07 ms at 0.5 m/px, of which the static part is ~0.04 ms, and ~0.9 ms at
+0.1 m/px.
 
 * Static layers: two 3-channel interleaved warps de-interleaved with ``cv2.split`` straight into
   ``out[c]`` beat six single-channel warps into ``out[c]`` (0.5 m/px: 0.026 vs 0.051 ms; 0.1 m/px:
   0.40 vs 0.50 ms), and ``cv2.split`` beats a numpy transpose copy by ~2x. cv2 calls take their
   arguments positionally: keyword parsing costs ~6 us a call.
-* Agents: cv2.fillPoly costs ~1 us a call plus ~0.5 us a polygon (its Python binding converts each
-  polygon), so about 45 us of the agents' ~80 us at 0.5 m/px go to it; the rest is ~40 numpy calls
-  of ~1 us each. A sample that the next one repeats exactly (an agent standing still) is skipped,
-  being drawn over anyway.
-* cv2.fillPoly fills by the even-odd rule: the overlap of two polygons of one call stays empty
-  (pedestrians overlap often, ~0.7 pairs per simulated step). Boxes whose bounding rectangles
-  overlap another box of their call are found with one vectorized band test (~20 us) and drawn by
-  themselves.
+* Agents: all box corners come from a handful of vectorized numpy operations; a small compiled
+  scanline loop (:func:`_fill_boxes`, numba) fills them. Through cv2.fillPoly the boxes took ~80 us
+  at 0.5 m/px (a Python call per group of boxes, each polygon converted separately, and extra
+  passes because fillPoly's even-odd rule empties the overlap of two polygons of one call).
+  A sample that the next one repeats exactly (an agent standing still) is skipped, being drawn
+  over anyway.
 * Threads: OpenCV's default (all cores) is left alone. It is neutral at 0.5 m/px and makes the
   0.1 m/px warps ~1.8x faster; ``cv2.setNumThreads`` is process-global, so the rasterizer never
   changes it.
@@ -62,9 +58,9 @@ run-to-run noise. Thirty moving agents all in view (150 boxes) take ~0.25 ms and
 from __future__ import annotations
 
 import math
-import operator
 
 import cv2
+import numba
 import numpy as np
 
 from .config import PEDESTRIAN, RasterConfig
@@ -113,9 +109,6 @@ _Q_L = np.array([-1j, -1j, 1j, 1j], np.complex128)
 # raster channel offset (from CH_TARGET) of each class: vehicles 1, pedestrians 2
 _CLASS_CHANNEL = np.array([1, 1, 1, 2], np.int64)
 _UNSIGNED = {1: np.uint8, 2: np.uint16, 4: np.uint32, 8: np.uint64}
-_BOX_INSET = 0.5 * _ONE  # boxes are drawn this much smaller per side, which makes their mean area right
-_GROUP_GAP = float(1 << 26)  # x offset between groups in the overlap test (fixed point; rasters are < 2^16)
-_OVERLAP_TOL = 0.25 * _ONE  # per box: rectangles overlapping by < 2 * this (0.5 px) fill correctly in one call
 
 
 def heading_code(heading) -> np.ndarray:
@@ -141,6 +134,51 @@ def decode_lane_direction(code_array) -> np.ndarray:
 def _fade_values(T: int) -> list[int]:
     """Intensity of history sample t of T: round(255 (t + 1) / T)."""
     return [int(math.floor(255 * (t + 1) / T + 0.5)) for t in range(T)]
+
+
+@numba.njit(cache=True, nogil=True)
+def _fill_boxes(planes, corners, values, chan):  # pragma: no cover  (compiled)
+    """Fill convex quadrilaterals into ``planes`` [3, H, W] uint8, in order (later ones on top).
+
+    ``corners`` [K, 4, 2] float (col, row) with pixel centres at integers, ``values`` [K] uint8,
+    ``chan`` [K] plane index. A pixel is filled when its centre lies inside the box (rows and
+    columns are taken half-open, so boxes sharing an edge never both take its pixels); a box that
+    covers no pixel centre still marks the pixel under its centre. A compiled loop because the
+    OpenCV route costs a Python call per box group plus numpy bookkeeping (about 80 us a raster),
+    and cv2.fillPoly's even-odd rule drops the overlap of two boxes filled in one call.
+    """
+    H, W = planes.shape[1], planes.shape[2]
+    for k in range(corners.shape[0]):
+        y_lo, y_hi = corners[k, 0, 1], corners[k, 0, 1]
+        for e in range(1, 4):
+            y_lo = min(y_lo, corners[k, e, 1])
+            y_hi = max(y_hi, corners[k, e, 1])
+        r0 = max(0, int(math.ceil(y_lo)))
+        r1 = min(H - 1, int(math.ceil(y_hi)) - 1)
+        v, c_ = values[k], chan[k]
+        drawn = False
+        for r in range(r0, r1 + 1):
+            y = float(r)
+            x_lo, x_hi = 1e30, -1e30
+            for e in range(4):
+                x0, y0 = corners[k, e, 0], corners[k, e, 1]
+                x1, y1 = corners[k, (e + 1) % 4, 0], corners[k, (e + 1) % 4, 1]
+                if (y0 <= y < y1) or (y1 <= y < y0):
+                    x = x0 + (y - y0) * (x1 - x0) / (y1 - y0)
+                    x_lo = min(x_lo, x)
+                    x_hi = max(x_hi, x)
+            if x_lo <= x_hi:
+                c0 = max(0, int(math.ceil(x_lo)))
+                c1 = min(W - 1, int(math.ceil(x_hi)) - 1)
+                for c in range(c0, c1 + 1):
+                    planes[c_, r, c] = v
+                    drawn = True
+        if not drawn:
+            cx = 0.25 * (corners[k, 0, 0] + corners[k, 1, 0] + corners[k, 2, 0] + corners[k, 3, 0])
+            cy = 0.25 * (corners[k, 0, 1] + corners[k, 1, 1] + corners[k, 2, 1] + corners[k, 3, 1])
+            ci, ri = int(math.floor(cx + 0.5)), int(math.floor(cy + 0.5))
+            if 0 <= ci < W and 0 <= ri < H:
+                planes[c_, ri, ci] = v
 
 
 def _relative_luts() -> np.ndarray:
@@ -236,10 +274,7 @@ class Rasterizer:
         self._centre_fix = complex((W - 1) * 0.5 * _ONE, (H - 1) * 0.5 * _ONE)
         self._half_w = (W - 1) * 0.5 * _ONE
         self._half_hw = (H - W) * 0.5 * _ONE  # added to the column half size gives the row half size
-        self._step_key = np.arange(64) * 4  # group key = 4 * sample + channel
-        self._key_grid = np.arange(4 * 64 + 1)
-        self._fade = [_fade_values(t) if t else [] for t in range(17)]
-        self._partner_idx = np.zeros((0, 0), np.intp)
+        self._fade_u8 = [np.array(_fade_values(t), np.uint8) for t in range(17)]
         self._box_cache = None
 
     # ------------------------------------------------------------------------------------------
@@ -556,85 +591,17 @@ class Rasterizer:
             rep &= hh[:-1] == hh[1:]
             rep &= valid[1:]
             vis[:-1] &= ~rep
-        sel = vis.ravel().nonzero()[0]  # t-major
+        sel = vis.ravel().nonzero()[0]  # t-major: oldest sample first, so newer boxes are drawn over
         if sel.size == 0:
             return
-        key = (self._step_key[:T, None] + ch).ravel()[sel] if T <= 64 else (np.arange(T)[:, None] * 4 + ch).ravel()[sel]
-        order = np.argsort(key, kind="stable")  # by (sample, channel), oldest first
-        sel, key = sel[order], key[order]
-        # corner offsets f + l, f - l, -f - l, -f + l (forward f, left l) = conj(e^{i(heading - h)}) * q
-        rot = np.exp(1j * (h - hh.ravel()[sel]))
+        rot = np.exp(1j * (h - hh.ravel()[sel]))  # corner offsets are rotated by heading - h
         off = q[sel % N]
         off *= rot[:, None]
-        zs = z.ravel()[sel]
-        corners = off + zs[:, None]
-        poly = np.rint(corners.view(np.float64)).reshape(-1, 4, 2).astype(np.int32)
-        K = sel.size
-        G = 4 * T
-        bounds = np.searchsorted(key, self._key_grid[: G + 1] if G < len(self._key_grid) else np.arange(G + 1))
-        bounds = bounds.tolist()
-        gmax = max(map(operator.sub, bounds[1:], bounds[:-1]))
-        planes = (out[CH_TARGET], out[CH_VEHICLES], out[CH_PEDESTRIANS], None)
-        values = self._fade[T] if T < len(self._fade) else _fade_values(T)
-
-        # cv2.fillPoly fills by the even-odd rule: where two boxes of one call overlap their common
-        # interior stays empty. In every pair of a group whose bounding rectangles overlap (by more
-        # than half a pixel) the earlier box is therefore left out of the group's call and drawn by
-        # itself (same rasterization rules), which leaves no overlapping pair inside any one call.
-        alone = None
-        if gmax > 1:
-            # bounding rectangles as intervals; groups are moved apart in x so that boxes of
-            # different groups never meet; index K is a sentinel that meets nothing
-            a0, a1 = off[:, 0], off[:, 1]
-            ex = np.maximum(np.abs(a0.real), np.abs(a1.real))
-            ex -= _OVERLAP_TOL
-            ey = np.maximum(np.abs(a0.imag), np.abs(a1.imag))
-            ey -= _OVERLAP_TOL
-            x = key * _GROUP_GAP + zs.real
-            box = np.empty((4, K + 1))
-            box[:2, K], box[2:, K] = np.inf, -np.inf
-            np.subtract(x, ex, out=box[0, :K])
-            np.subtract(zs.imag, ey, out=box[1, :K])
-            np.add(x, ex, out=box[2, :K])
-            np.add(zs.imag, ey, out=box[3, :K])
-            j = np.minimum(self._partners(K, gmax - 1), K)  # partners up to a group's size ahead
-            lox, loy, hix, hiy = box
-            hit = lox[j] < hix[:K, None]
-            hit &= hix[j] > lox[:K, None]
-            hit &= loy[j] < hiy[:K, None]
-            hit &= hiy[j] > loy[:K, None]
-            if hit.any():
-                alone = np.flatnonzero(hit.any(1))
-        if alone is None:
-            for g in range(G):
-                i0, i1 = bounds[g], bounds[g + 1]
-                if i1 > i0:
-                    cv2.fillPoly(planes[g & 3], poly[i0:i1], values[g >> 2], cv2.LINE_8, SHIFT)
-            return
-        keep = np.ones(K, bool)
-        keep[alone] = False
-        batch = poly[keep]
-        shift = np.searchsorted(alone, bounds).tolist()  # alone boxes before each group boundary
-        alone = alone.tolist()
-        p = 0
-        for g in range(G):
-            i0, i1 = bounds[g], bounds[g + 1]
-            if i1 == i0:
-                continue
-            img, val = planes[g & 3], values[g >> 2]
-            cv2.fillPoly(img, batch[i0 - shift[g]:i1 - shift[g + 1]], val, cv2.LINE_8, SHIFT)
-            while p < len(alone) and alone[p] < i1:
-                m = alone[p]
-                cv2.fillPoly(img, poly[m:m + 1], val, cv2.LINE_8, SHIFT)
-                p += 1
-
-    def _partners(self, K: int, D: int) -> np.ndarray:
-        """[K, D] view: row i holds i + 1 .. i + D (cached)."""
-        P = self._partner_idx
-        if P.shape[0] < K or P.shape[1] < D:
-            P = np.arange(max(K, P.shape[0]))[:, None] + np.arange(1, max(D, P.shape[1]) + 1)
-            self._partner_idx = P
-        return P[:K, :D]
+        off += z.ravel()[sel][:, None]
+        corners = off.view(np.float64).reshape(-1, 4, 2)
+        corners *= 1.0 / _ONE  # raster (col, row), pixel centres at integers
+        fade = self._fade_u8[T] if T < len(self._fade_u8) else np.array(_fade_values(T), np.uint8)
+        _fill_boxes(out[CH_TARGET:CH_PEDESTRIANS + 1], corners, fade[sel // N], ch[sel % N])
 
     def _boxes(self, ln: np.ndarray, wd: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Per agent: the unrotated corner offsets (:meth:`_box_q`) and the culling reach (half the
@@ -650,8 +617,7 @@ class Rasterizer:
 
     def _box_q(self, ln: np.ndarray, wd: np.ndarray, f: float) -> np.ndarray:
         """[N, 4] complex: the corner offsets of each box before rotation, (-w - i l, w - i l, w + i l, -w + i l)
-        with w, l the half width and length in fixed-point pixels, each less _BOX_INSET (cv2 also fills
-        the pixels an outline passes through: on average about half a pixel around a polygon)."""
-        hw = np.maximum(wd * (0.5 * f) - _BOX_INSET, 0.0)
-        hl = np.maximum(ln * (0.5 * f) - _BOX_INSET, 0.0)
+        with w, l the half width and length in fixed-point pixels."""
+        hw = wd * (0.5 * f)
+        hl = ln * (0.5 * f)
         return hw[:, None] * _Q_W + hl[:, None] * _Q_L

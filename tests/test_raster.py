@@ -348,10 +348,9 @@ def test_invalid_and_out_of_view_agents_not_drawn(rasters):
 
 
 def _box_pixels(r, origin, heading, xy, h, length, width):
-    """Fixed-point (shift 4) raster corners [n, 4, 2] of boxes, drawn half a pixel smaller per side
-    as the rasterizer does."""
-    L = np.maximum(np.asarray(length) - r.mpp, 0.0)[:, None]
-    W = np.maximum(np.asarray(width) - r.mpp, 0.0)[:, None]
+    """Fixed-point (shift 4) raster corners [n, 4, 2] of boxes, for cv2."""
+    L = np.asarray(length, dtype=float)[:, None]
+    W = np.asarray(width, dtype=float)[:, None]
     fw = np.stack((np.cos(h), np.sin(h)), -1)
     lw = np.stack((-np.sin(h), np.cos(h)), -1)
     corners = np.stack((xy + fw * L / 2 + lw * W / 2, xy + fw * L / 2 - lw * W / 2,
@@ -360,11 +359,17 @@ def _box_pixels(r, origin, heading, xy, h, length, width):
 
 
 def _union_reference(r, origin, heading, xy, h, length, width):
-    """Each box filled by its own cv2.fillPoly call (the same rasterization, no even-odd cancelling)."""
-    img = np.zeros((r.height, r.width), np.uint8)
-    for px in _box_pixels(r, origin, heading, xy, h, length, width):
-        cv2.fillPoly(img, [px], 255, cv2.LINE_8, 4)
-    return img
+    """The pixels whose centres lie inside any of the boxes (the rasterizer's coverage rule),
+    computed geometrically from the pixel centres."""
+    rows, cols = np.mgrid[0 : r.height, 0 : r.width]
+    centres = r.pixel_to_world(np.stack((cols, rows), -1).astype(float), origin, heading)
+    inside = np.zeros((r.height, r.width), bool)
+    for p, a, ln, wd in zip(xy, h, length, width, strict=True):
+        d = centres - p
+        along = d[..., 0] * np.cos(a) + d[..., 1] * np.sin(a)
+        across = -d[..., 0] * np.sin(a) + d[..., 1] * np.cos(a)
+        inside |= (np.abs(along) < ln / 2) & (np.abs(across) < wd / 2)
+    return np.where(inside, 255, 0).astype(np.uint8)
 
 
 @pytest.mark.parametrize("cls", [0, PEDESTRIAN])

@@ -26,6 +26,7 @@ import bisect
 import math
 from typing import Any
 
+import numba
 import numpy as np
 import pymunk
 import pymunk.batch as pb
@@ -50,6 +51,72 @@ COLL_VEHICLE, COLL_PEDESTRIAN = 1, 2
 B_MAX = 8.0  # hard braking limit, m/s^2
 STEER_MAX = 0.6  # rad
 PED_SAFE_DECEL = 2.5  # a pedestrian steps out only if approaching vehicles can stop at this decel
+
+
+@numba.njit(cache=True, nogil=True)
+def _vehicle_control(dt, elapsed, S, ds, tx, ty, tcos, tsin, theading, tkappa, tvcurve,
+                     active, pos, heading, base, act_f, lead, lead_c, stop_c, s0, headway, idm_c, a_max, v_des,
+                     sqrt_lat, k_head, steer_c, external, auto_steer, ext_accel, ext_steer,
+                     s, lat_err, speed, accel, yaw_rate, rec):  # pragma: no cover  (compiled)
+    """Per vehicle slot: project the pose on the route (arc length ``s``, lateral error), then IDM
+    towards the nearer of the leader and the stop point, and curvature feed-forward plus heading
+    and cross-track feedback steering on a kinematic bicycle; writes speed, acceleration, yaw rate
+    and the pymunk velocity records. Route tables are flat ([route * S + sample]).
+
+    A compiled loop: written with numpy it is ~45 small-array calls (~45 us) per control tick,
+    the largest cost of a simulation step.
+    """
+    V = lead.shape[0]
+    flat = np.empty(V, np.int64)
+    for i in range(V):
+        # progress: project the new pose near where the last command took the vehicle (clamped:
+        # an external vehicle may leave its route, and then its projection is meaningless)
+        k = int((s[i] + speed[i] * elapsed) / ds + 0.5)
+        k = min(max(k, 0), S - 1)
+        f = k + base[i]
+        flat[i] = f
+        dx, dy = pos[i, 0] - tx[f], pos[i, 1] - ty[f]
+        c, sn = tcos[f], tsin[f]
+        if active[i]:
+            s[i] = k * ds + dx * c + dy * sn
+        lat_err[i] = (dy * c - dx * sn) * act_f[i]
+    two_pi = 2.0 * math.pi
+    tan_max = math.tan(STEER_MAX)
+    for i in range(V):
+        f = flat[i]
+        v = speed[i]
+        j = lead[i]
+        g_lead = s[j] - s[i] - lead_c[i]
+        g_stop = stop_c[i] - s[i]
+        if g_stop < g_lead:
+            gap, v_lead = g_stop, 0.0
+        else:
+            gap, v_lead = g_lead, speed[j]
+        s_star = s0[i] + max(0.0, v * (headway[i] + (v - v_lead) * idm_c[i]))
+        inter = s_star / max(gap, 0.1)
+        v0 = min(v_des[i], tvcurve[f] * sqrt_lat[i])
+        r = v / v0
+        r *= r
+        acc = a_max[i] * (1.0 - r * r - inter * inter)
+        acc = min(max(acc, -B_MAX), a_max[i])
+        if external[i]:
+            acc = ext_accel[i]
+        v_new = max(v + acc * dt, 0.0)
+        accel[i] = (v_new - v) / dt
+        psi = heading[i] - theading[f]
+        psi = (psi + math.pi) % two_pi - math.pi
+        w = v * tkappa[f] - k_head[i] * psi - lat_err[i] / max(v, 1.0)
+        w_lim = v_new * steer_c[i]
+        w = min(max(w, -w_lim), w_lim)
+        if external[i] and not auto_steer[i]:
+            steer = min(max(ext_steer[i], -STEER_MAX), STEER_MAX)
+            w = v_new * math.tan(steer) * steer_c[i] / tan_max
+        speed[i] = v_new
+        yaw_rate[i] = w
+        h_mid = heading[i] + 0.5 * dt * w
+        rec[i, 0] = v_new * math.cos(h_mid)
+        rec[i, 1] = v_new * math.sin(h_mid)
+        rec[i, 2] = w
 
 
 def _shapes_overlap(a: pymunk.Shape, b: pymunk.Shape) -> bool:
@@ -822,60 +889,18 @@ class World:
     # ------------------------------------------------------------------------------------------
     # control layer: every physics step, a fixed short sequence of array operations
     def _control(self, dt: float) -> None:
-        """Commands for the next control period ``dt``: IDM and steering for every vehicle slot.
-
-        Free slots have zero gains and speed, so they get zero commands without masking.
-        """
+        """Commands for the next control period ``dt``: IDM and steering for every vehicle slot
+        (:func:`_vehicle_control`). Free slots have zero gains and speed, so they get zero commands."""
         V = self.V
         t = self._tab
-        v = self.speed[:V]
-        # progress: project the new pose on the route near where the last command took it
-        s_old = self.s[:V]
         elapsed = self.time - self._progress_time
         self._progress_time = self.time
-        # (clamped: an external vehicle may leave its route, and then its projection is meaningless)
-        idx = np.minimum(np.maximum(((s_old + v * elapsed) * t.inv_ds + 0.5).astype(np.intp), 0), t.S - 1)
-        flat = idx + self._base
-        d = self.pos[:V] - t.xy.take(flat, axis=0)
-        c, sn = t.cos.take(flat), t.sin.take(flat)
-        dx, dy = d[:, 0], d[:, 1]
-        s = np.where(self.active[:V], idx * t.ds + dx * c + dy * sn, s_old)
-        self.s[:V] = s
-        self.lat_err = (dy * c - dx * sn) * self._veh_act_f
-        # IDM towards the nearer of the leader and the stop point
-        g_lead = s.take(self._lead) - s - self._lead_c
-        g_stop = self._stop_c - s
-        use_stop = g_stop < g_lead
-        gap = np.minimum(g_lead, g_stop)
-        dv = v - np.where(use_stop, 0.0, v.take(self._lead))
-        s_star = self.s0 + np.maximum(0.0, v * (self.headway + dv * self._idm_c))
-        inter = s_star / np.maximum(gap, 0.1)
-        v0 = np.minimum(self.v_des, t.vcurve.take(flat) * self._sqrt_lat)
-        r = v / v0
-        r *= r
-        acc = self.a_max * (1.0 - r * r - inter * inter)
-        acc = np.minimum(np.maximum(acc, -B_MAX), self.a_max)
-        if self._n_external:
-            acc = np.where(self.external, self.ext_accel, acc)
-        v_new = np.maximum(v + acc * dt, 0.0)
-        self.accel[:V] = (v_new - v) * (1.0 / dt)
-        # steering: curvature feed-forward plus heading and cross-track feedback
-        psi = self.heading[:V] - t.heading.take(flat)
-        psi = (psi + math.pi) % (2 * math.pi) - math.pi
-        w = v * t.kappa_ff.take(flat) - self._k_head * psi - self.lat_err / np.maximum(v, 1.0)
-        w_lim = v_new * self._steer_c
-        w = np.minimum(np.maximum(w, -w_lim), w_lim)
-        if self._n_external:
-            steer = np.minimum(np.maximum(self.ext_steer, -STEER_MAX), STEER_MAX)
-            manual = self.external & ~self.ext_auto_steer
-            w = np.where(manual, v_new * np.tan(steer) * self._steer_c / math.tan(STEER_MAX), w)
-        self.speed[:V] = v_new
-        self.yaw_rate[:V] = w
-        rec = self._vel_rec
-        h_mid = self.heading[:V] + (0.5 * dt) * w
-        np.multiply(v_new, np.cos(h_mid), out=rec[:V, 0])
-        np.multiply(v_new, np.sin(h_mid), out=rec[:V, 1])
-        rec[:V, 2] = w
+        _vehicle_control(
+            dt, elapsed, t.S, t.ds, t.x, t.y, t.cos, t.sin, t.heading, t.kappa_ff, t.vcurve,
+            self.active[:V], self.pos, self.heading, self._base, self._veh_act_f,
+            self._lead, self._lead_c, self._stop_c, self.s0, self.headway, self._idm_c, self.a_max, self.v_des,
+            self._sqrt_lat, self._k_head, self._steer_c, self.external, self.ext_auto_steer, self.ext_accel,
+            self.ext_steer, self.s, self.lat_err, self.speed, self.accel, self.yaw_rate, self._vel_rec)
 
     def _ped_control(self, dt: float) -> None:
         """Pedestrian velocities for the next decision period ``dt``: straight to the point of their

@@ -119,6 +119,166 @@ def _vehicle_control(dt, elapsed, S, ds, tx, ty, tcos, tsin, theading, tkappa, t
         rec[i, 2] = w
 
 
+@numba.njit(cache=True, nogil=True)
+def _pedestrian_decide(dt, active, s, V, phase, hesitate, v_des, cross, kerb, s_end_cross, sig_arm, ped_sig,
+                       length, speed, vc_id, vc_s0, vc_s1, walk_speed, s_hold, occupied):  # pragma: no cover
+    """Pedestrians at their kerb step out when their signal (if any) allows, their hesitation has
+    passed and every vehicle that could reach the crossing can still stop comfortably (or none is
+    on it); on the far side they are done with it. Writes walking speeds, how far each may walk
+    (the kerb until allowed) and which crossings are occupied. Pedestrian arrays are indexed
+    0..P-1; ``s``, ``length`` and ``speed`` are the world's full arrays (pedestrians from ``V``)."""
+    P = phase.shape[0]
+    any_kerb = False
+    for i in range(P):
+        if phase[i] == 0 and s[V + i] >= kerb[i]:
+            any_kerb = True
+            break
+    unsafe = np.zeros(occupied.shape[0], np.bool_)
+    if any_kerb:
+        # crossings that a vehicle could not stop for, looking one decision period ahead, or is on
+        for j in range(vc_id.shape[0]):
+            half = 0.5 * length[j]
+            v = speed[j]
+            reach = s[j] + half + v * v * (0.5 / PED_SAFE_DECEL) + v * (1.0 + dt)
+            rear = s[j] - half
+            for k in range(vc_id.shape[1]):
+                if vc_s0[j, k] < reach and vc_s1[j, k] > rear:
+                    unsafe[vc_id[j, k]] = True
+    for i in range(P):
+        walk = active[i]
+        sg = ped_sig[sig_arm[i]]
+        if phase[i] == 0 and s[V + i] >= kerb[i]:
+            hesitate[i] -= dt
+            if (sg == PED_WALK or sg == 0) and hesitate[i] <= 0 and not unsafe[cross[i]]:
+                phase[i] = 1
+            else:
+                walk = False
+        sp = v_des[i] if walk else 0.0
+        if phase[i] == 1:
+            if s[V + i] > s_end_cross[i]:
+                phase[i] = 2
+            else:
+                occupied[cross[i]] = True
+                if sg != PED_WALK and sg != 0:
+                    sp *= 1.3  # hurry once the walk signal has ended
+        walk_speed[i] = sp
+        # until allowed onto its crossing a pedestrian goes no further than the kerb
+        s_hold[i] = max(s[V + i], kerb[i]) if phase[i] == 0 else np.inf
+
+
+@numba.njit(cache=True, nogil=True)
+def _vehicle_decide(dt, signalized, veh_sig, active, s, speed, length, external, committed, stopped, wait_s,
+                    b_comf, s0, gap_accept, lo, hi, off, conf, zin, zout, vc_id, vc_s0, occupied,
+                    stopline, arm, major, rank, lead, lead_c, stop_c):  # pragma: no cover  (compiled)
+    """Per vehicle slot: its leader (the nearest vehicle ahead whose box overlaps a stretch of lane
+    the two routes share), its stop point (the nearest occupied crossing ahead, and the stop line
+    until it holds the junction), and junction access: a vehicle near its stop line is granted the
+    junction when its signal allows (green, or yellow too close to stop) or, without signals, when
+    its route has priority or it has stopped, no granted vehicle on a crossing route is still in
+    the conflict zone, no higher-priority vehicle on one arrives within its accepted gap, and no
+    simultaneous request on a crossing route has precedence (priority, waiting time, slot)."""
+    V = lead.shape[0]
+    INF = np.inf
+    for i in range(V):
+        best_j, best = i, INF
+        for j in range(V):
+            sj = s[j] - off[i, j]
+            if sj >= lo[i, j] and sj <= hi[i, j] and sj > s[i] and sj < best:
+                best, best_j = sj, j
+        if best < INF:
+            lead[i] = best_j
+            lead_c[i] = off[i, best_j] + 0.5 * (length[best_j] + length[i])
+        else:
+            lead[i] = i
+            lead_c[i] = -INF
+    # junction access
+    to_line = np.empty(V)
+    decide = np.zeros(V, np.bool_)
+    n_decide = 0
+    for i in range(V):
+        to_line[i] = stopline[i] - (s[i] + 0.5 * length[i])
+        if active[i] and external[i] and to_line[i] < 0.0:
+            committed[i] = True  # an external vehicle holds the junction once past its stop line
+        if active[i] and not committed[i] and not external[i] and to_line[i] < 15.0:
+            v = speed[i]
+            if to_line[i] < 3.0 and v < 0.5:
+                stopped[i] = True
+            if v < 1.0:
+                wait_s[i] += dt
+            # look ahead by one decision period so a grant is never too late to use
+            if to_line[i] < v * v / (2.0 * b_comf[i]) + 8.0 + v * dt:
+                if signalized:
+                    sg = veh_sig[arm[i]]
+                    can_stop = to_line[i] > v * v / (2.0 * b_comf[i]) - 0.5
+                    ok = sg == VEH_GREEN or (sg == VEH_YELLOW and not can_stop)
+                else:
+                    ok = major[i] or stopped[i]
+                if ok:
+                    decide[i] = True
+                    n_decide += 1
+    if n_decide:
+        cand = decide.copy()
+        key = np.empty(V)
+        for i in range(V):
+            key[i] = wait_s[i] * 10.0 - i * 1e-3 + (0.0 if signalized else rank[i] * 1e6)
+            if not decide[i]:
+                continue
+            for j in range(V):
+                if not conf[i, j]:
+                    continue
+                if committed[j] and s[j] - 0.5 * length[j] < zout[i, j]:
+                    cand[i] = False  # j holds a conflict zone
+                    break
+                if not signalized and not committed[j] and rank[j] > rank[i]:
+                    t_zone = (zin[i, j] - (s[j] + 0.5 * length[j])) / max(speed[j], 0.5)
+                    if t_zone > -1.0 and t_zone < gap_accept[i]:
+                        cand[i] = False  # a vehicle with priority arrives within the accepted gap
+                        break
+        grant = np.zeros(V, np.bool_)
+        for i in range(V):
+            if cand[i]:
+                grant[i] = True
+                for j in range(V):
+                    if conf[i, j] and cand[j] and key[j] > key[i]:
+                        grant[i] = False
+                        break
+        for i in range(V):
+            if grant[i]:
+                committed[i] = True
+    # stop points, in centre coordinates, aiming to halt 0.5 m short (IDM keeps s0 from an obstacle)
+    for i in range(V):
+        front = s[i] + 0.5 * length[i]
+        stop_front = INF
+        for k in range(vc_id.shape[1]):
+            if occupied[vc_id[i, k]] and vc_s0[i, k] > front - 0.2:
+                stop_front = min(stop_front, vc_s0[i, k])
+        stop_front -= 1.0
+        if not committed[i] and to_line[i] > -0.5:
+            stop_front = min(stop_front, stopline[i])
+        stop_c[i] = stop_front - 0.5 * length[i] + s0[i] - 0.5 if (active[i] and not external[i]) else INF
+
+
+@numba.njit(cache=True, nogil=True)
+def _pedestrian_control(dt, V, S, ds, px, py, nx, ny, ph, base, walk_speed, s_hold, offset, act_f,
+                        s, pos, heading, speed, yaw_rate, rec):  # pragma: no cover  (compiled)
+    """Pedestrian velocities for the next decision period ``dt``: straight to the point of their
+    path (shifted by their lateral offset) they reach by then; paths are smooth, so the chord stays
+    within centimetres of them. ``s`` then holds where each will be at the end of the period."""
+    two_pi = 2.0 * math.pi
+    for i in range(base.shape[0]):
+        a = V + i
+        s_new = min(s[a] + walk_speed[i] * dt, s_hold[i])
+        f = min(int(s_new / ds + 0.5), S - 1) + base[i]
+        g = act_f[i] / dt
+        vx = (px[f] + offset[i] * nx[f] - pos[a, 0]) * g
+        vy = (py[f] + offset[i] * ny[f] - pos[a, 1]) * g
+        w = ((ph[f] - heading[a] + math.pi) % two_pi - math.pi) * g
+        rec[a, 0], rec[a, 1], rec[a, 2] = vx, vy, w
+        speed[a] = math.hypot(vx, vy)
+        yaw_rate[a] = w
+        s[a] = s_new
+
+
 def _shapes_overlap(a: pymunk.Shape, b: pymunk.Shape) -> bool:
     """Exact overlap test of a box (vehicle) with a box or a circle (pedestrian), by separating axes."""
 
@@ -770,121 +930,26 @@ class World:
 
     def _pedestrians_decide(self) -> np.ndarray:
         """Which pedestrians walk, and which crossings they occupy (bool [C + 1]; the last entry
-        stands for "no crossing")."""
+        stands for "no crossing"). See :func:`_pedestrian_decide`."""
         V = self.V
-        act = self.active[V:]
-        s = self.s[V:]
-        c = self._pc
-        phase = self.ped_phase
-        walk = act.copy()
-        at_kerb = (phase == 0) & (s >= self._pc_kerb)  # phase 0 only for live pedestrians
-        sig = self._ped_sig_ext[self._pc_sigarm]  # PED_NONE for unmarked crossings
-        if at_kerb.any():
-            self.ped_hesitate[at_kerb] -= self._decide_dt
-            unsafe = self._crossing_unsafe()
-            ok = (sig == PED_WALK) | (sig == 0)
-            go = at_kerb & ok & (self.ped_hesitate <= 0) & ~unsafe[c]
-            phase[go] = 1
-            walk &= ~(at_kerb & ~go)
-        on = phase == 1
-        done = on & (s > self._pc_s1)
-        phase[done] = 2
-        on &= ~done
-        speed = np.where(walk, self.ped_v_des, 0.0)
-        if on.any():  # hurry once the walk signal has ended
-            speed = np.where(on & (sig != PED_WALK) & (sig != 0), 1.3 * speed, speed)
-            occupied = np.bincount(c[on], minlength=self._n_cross + 1) > 0
-        else:
-            occupied = self._no_cross
-        self._ped_walk_speed[:] = speed
-        # until allowed onto its crossing a pedestrian goes no further than the kerb
-        self._ped_s_hold = np.where(phase == 0, np.maximum(s, self._pc_kerb), np.inf)
+        occupied = np.zeros(self._n_cross + 1, np.bool_)
+        _pedestrian_decide(
+            self._decide_dt, self.active[V:], self.s, V, self.ped_phase, self.ped_hesitate, self.ped_v_des,
+            self._pc, self._pc_kerb, self._pc_s1, self._pc_sigarm, self._ped_sig_ext,
+            self.length, self.speed, self._vc_id, self._vc_s0, self._vc_s1,
+            self._ped_walk_speed, self._ped_s_hold, occupied)
         return occupied
 
-    def _crossing_unsafe(self) -> np.ndarray:
-        """Crossings that some vehicle could not stop for (or is on): bool [C + 1]."""
-        V = self.V
-        half = self.length[:V] * 0.5
-        v = self.speed[:V]
-        # look one decision period ahead: the vehicle keeps moving until the next decision
-        reach = (self.s[:V] + half) + (v * v * (0.5 / PED_SAFE_DECEL) + v * (1.0 + self._decide_dt))
-        bad = (self._vc_s0 < reach[:, None]) & (self._vc_s1 > (self.s[:V] - half)[:, None])
-        if not bad.any():
-            return self._no_cross
-        return np.bincount(self._vc_id[bad], minlength=self._n_cross + 1) > 0
-
     def _vehicles_decide(self, occupied: np.ndarray) -> None:
+        """Leaders, stop points and junction access for every vehicle slot (:func:`_vehicle_decide`)."""
         V = self.V
-        act = self.active[:V]
-        s = self.s[:V]
-        v = self.speed[:V]
-        half = self.length[:V] * 0.5
-        front = s + half
-        # leaders: vehicles whose box overlaps a stretch of lane this vehicle shares with them
-        # (lo/hi are widened by the other's half-length; -inf/+inf rule out inactive slots)
-        sj = s[None, :] - self._off_vv
-        rel = (sj >= self._lo_vv) & (sj <= self._hi_vv) & (sj > s[:, None])
-        gap = np.where(rel, sj, np.inf)
-        lead = np.argmin(gap, axis=1)
-        ar = self._arange_v
-        has = gap[ar, lead] < np.inf
-        self._lead[:] = np.where(has, lead, ar)
-        self._lead_c[:] = np.where(has, self._off_vv[ar, lead] + half[lead] + half, -np.inf)
-        # stop points: occupied crossings ahead, and the stop line until the junction is granted
-        cs0 = self._vc_s0
-        blocked = occupied[self._vc_id] & (cs0 > (front - 0.2)[:, None])
-        stop_front = np.where(blocked, cs0, np.inf).min(axis=1) - 1.0
-        to_line = self._v_stopline - front
-        self._junction_access(act, s, v, half, to_line)
-        hold = ~self.committed & (to_line > -0.5)
-        stop_front = np.minimum(stop_front, np.where(hold, self._v_stopline, np.inf))
-        # in centre coordinates, aiming to halt 0.5 m short (IDM keeps s0 from an obstacle)
-        self._stop_c[:] = np.where(act & ~self.external, stop_front - half + self.s0 - 0.5, np.inf)
-
-    def _junction_access(self, act, s, v, half, to_line) -> None:
-        dt = self._decide_dt
-        free = act & ~self.committed & ~self.external
-        near = free & (to_line < 15.0)
-        if not near.any() and not self._n_external:
-            return
-        self.stopped_at_line |= near & (to_line < 3.0) & (v < 0.5)
-        self.wait_s += dt * (near & (v < 1.0))
-        # look ahead by one decision period so a vehicle is never granted too late to use it
-        decide = near & (to_line < v * v / (2.0 * self.b_comf) + 8.0 + v * dt)
-        # external vehicles take the junction when their front passes the stop line
-        if self._n_external:
-            self.committed |= act & self.external & (to_line < 0.0)
-        if not decide.any():
-            return
-        if self._signalized:
-            sig = self._veh_sig[self._v_arm]
-            can_stop = to_line > v * v / (2.0 * self.b_comf) - 0.5
-            allowed = (sig == VEH_GREEN) | ((sig == VEH_YELLOW) & ~can_stop)
-        else:
-            allowed = self._v_major | self.stopped_at_line
-        cand = decide & allowed
-        if not cand.any():
-            return
-        conf = self._conf_vv  # only live slots conflict
-        # zones of j (column) with respect to i (row), on j's route
-        rear_j = (s - half)[None, :]
-        busy = conf & self.committed[None, :] & (rear_j < self._zout_vv)
-        block = busy.any(axis=1)
-        if not self._signalized:
-            rank = self._v_rank
-            front_j = (s + half)[None, :]
-            t_zone = (self._zin_vv - front_j) / np.maximum(v, 0.5)[None, :]
-            coming = conf & ~self.committed[None, :] & (rank[None, :] > rank[:, None]) & (t_zone > -1.0) & (
-                t_zone < self.gap_accept[:, None])
-            block |= coming.any(axis=1)
-            key = rank * 1e6 + self.wait_s * 10.0 - self._arange_v * 1e-3
-        else:
-            key = self.wait_s * 10.0 - self._arange_v * 1e-3
-        cand &= ~block
-        if cand.any():
-            rival = conf & cand[None, :] & (key[None, :] > key[:, None])
-            grant = cand & ~rival.any(axis=1)
-            self.committed |= grant
+        sig = self._veh_sig if self._signalized else np.zeros(len(self.layout.arms), np.uint8)
+        _vehicle_decide(
+            self._decide_dt, self._signalized, sig, self.active[:V], self.s, self.speed, self.length,
+            self.external, self.committed, self.stopped_at_line, self.wait_s, self.b_comf, self.s0,
+            self.gap_accept, self._lo_vv, self._hi_vv, self._off_vv, self._conf_vv, self._zin_vv, self._zout_vv,
+            self._vc_id, self._vc_s0, occupied, self._v_stopline, self._v_arm, self._v_major, self._v_rank,
+            self._lead, self._lead_c, self._stop_c)
 
     # ------------------------------------------------------------------------------------------
     # control layer: every physics step, a fixed short sequence of array operations
@@ -903,26 +968,11 @@ class World:
             self.ext_steer, self.s, self.lat_err, self.speed, self.accel, self.yaw_rate, self._vel_rec)
 
     def _ped_control(self, dt: float) -> None:
-        """Pedestrian velocities for the next decision period ``dt``: straight to the point of their
-        path they reach by then (paths are smooth, so the chord stays within centimetres of them)."""
-        V = self.V
+        """Pedestrian velocities for the next decision period ``dt`` (:func:`_pedestrian_control`)."""
         pt = self._ptab
-        v = self._ped_walk_speed
-        s_new = np.minimum(self.s[V:] + v * dt, self._ped_s_hold)
-        k = np.minimum((s_new * pt.inv_ds + 0.5).astype(np.intp), pt.S - 1) + self._ped_base
-        off = self.ped_offset
-        f = self._ped_act_f * (1.0 / dt)
-        rec = self._vel_rec
-        vx = (pt.x.take(k) + off * pt.nx.take(k) - self.pos[V:, 0]) * f
-        vy = (pt.y.take(k) + off * pt.ny.take(k) - self.pos[V:, 1]) * f
-        rec[V:, 0] = vx
-        rec[V:, 1] = vy
-        w = pt.heading.take(k) - self.heading[V:]
-        w = ((w + math.pi) % (2 * math.pi) - math.pi) * f
-        rec[V:, 2] = w
-        self.speed[V:] = np.hypot(vx, vy)
-        self.yaw_rate[V:] = w
-        self.s[V:] = s_new  # where the pedestrian will be at the end of the period
+        _pedestrian_control(dt, self.V, pt.S, pt.ds, pt.x, pt.y, pt.nx, pt.ny, pt.heading, self._ped_base,
+                            self._ped_walk_speed, self._ped_s_hold, self.ped_offset, self._ped_act_f,
+                            self.s, self.pos, self.heading, self.speed, self.yaw_rate, self._vel_rec)
 
     # ------------------------------------------------------------------------------------------
     # histories

@@ -186,14 +186,18 @@ def test_exact_overlap_check_of_pymunk_contacts():
 
     from envs.world import _shapes_overlap
 
+    keep = []  # a shape refers to its body weakly: keep the bodies alive
+
     def box(x, y, angle, size=(4.5, 1.9)):
         b = pymunk.Body(body_type=pymunk.Body.KINEMATIC)
         b.position, b.angle = (x, y), angle
+        keep.append(b)
         return pymunk.Poly.create_box(b, size)
 
     def circle(x, y):
         b = pymunk.Body(body_type=pymunk.Body.KINEMATIC)
         b.position = (x, y)
+        keep.append(b)
         return pymunk.Circle(b, 0.3)
 
     h = -1.2457960248243538  # the case Chipmunk reported as a 5.6 m deep contact

@@ -1,12 +1,15 @@
 """The intersection world: scripted traffic and pedestrians on a pymunk space, state in flat arrays.
 
 Slots ``0 .. V-1`` hold vehicles and ``V .. V+P-1`` pedestrians (``V = max_vehicles``,
-``P = max_pedestrians``); ``active`` marks the live ones. Every agent is a kinematic pymunk body:
-each physics step the vectorised controllers compute velocities for all slots, one batch call hands
-them to pymunk, pymunk moves the bodies and detects contacts, and one batch call reads the poses
-back into the arrays. There is no per-agent Python in the step except spawning and despawning.
+``P = max_pedestrians``); ``active`` marks the live ones. Every agent is a kinematic pymunk body.
+Three rates: every ``dt`` pymunk moves the bodies and detects contacts and one batch call reads the
+poses back into the arrays; at ``control_hz`` the vehicle controller computes every slot's
+velocity, handed to pymunk in one batch call; at ``decision_hz`` every driver and pedestrian
+re-perceives the scene. The controller and the decision layer are small compiled loops over the
+slots (numba: the same rules written with numpy took 25-60 small-array calls each, which made up
+nearly all of a step's cost); there is no per-agent Python except spawning and despawning.
 
-Behaviour (all vectorised over slots):
+Behaviour:
 
 * Vehicles follow routes (inbound lane -> connector -> outbound lane) with IDM longitudinal control
   and a curvature feed-forward plus heading/lateral feedback steering law on a kinematic bicycle.

@@ -310,18 +310,16 @@ def _shapes_overlap(a: pymunk.Shape, b: pymunk.Shape) -> bool:
 
 
 class _FlatTable:
-    """A :class:`PathTable` flattened to [P * S, ...] so per-slot lookups are one ``take``."""
+    """A :class:`PathTable` flattened to 1-D arrays indexed by ``path * S + sample``, as the
+    compiled kernels read them."""
 
     def __init__(self, table, vcurve: np.ndarray | None = None):
-        P, S = table.heading.shape
-        self.S, self.ds, self.inv_ds = S, table.ds, 1.0 / table.ds
-        self.xy = np.ascontiguousarray(table.xy.reshape(P * S, 2))
+        S = table.heading.shape[1]
+        self.S, self.ds = S, table.ds
+        self.x, self.y = table.xy[..., 0].reshape(-1).copy(), table.xy[..., 1].reshape(-1).copy()
         self.heading = table.heading.reshape(-1).copy()
         self.cos, self.sin = np.cos(self.heading), np.sin(self.heading)
-        self.normal = np.stack((-self.sin, self.cos), axis=1)
-        self.x, self.y = self.xy[:, 0].copy(), self.xy[:, 1].copy()
-        self.nx, self.ny = -self.sin, self.cos
-        self.kappa = table.kappa.reshape(-1).copy()
+        self.nx, self.ny = -self.sin, self.cos  # left normals
         # curvature averaged over the next ~2 m: the steering feed-forward looks a little ahead
         n = max(1, int(round(2.0 / table.ds)))
         k = np.cumsum(np.pad(table.kappa, ((0, 0), (0, n))), axis=1)
@@ -424,7 +422,6 @@ class World:
         self._n_external = 0
         self._force_control = False
         self._any_contact = False
-        self._arange_v = np.arange(V)
         # physics records
         self._vel_rec = np.zeros((A, 3), f)
         self._park = np.stack((-1.0e4 - 30.0 * np.arange(A), np.full(A, -1.0e4)), axis=1)

@@ -397,7 +397,6 @@ class World:
         self.ped_hesitate = np.zeros(P, f)
         self._ped_walk_speed = np.zeros(P, f)
         self._ped_s_hold = np.full(P, np.inf)
-        self._ped_s_new = np.zeros(P, f)
         self._ped_base = np.zeros(P, np.intp)
         self._ped_act_f = np.zeros(P, f)
         # cached by the decision layer / at spawn for the per-step controller

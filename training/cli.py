@@ -49,6 +49,40 @@ def _simulate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _generate(args: argparse.Namespace) -> int:
+    from .datagen import generate, preset_config
+
+    overrides = json.loads(args.config) if args.config else {}
+    if not isinstance(overrides, dict):
+        raise SystemExit("--config must be a JSON object of DatasetConfig fields")
+    if args.seed is not None:
+        overrides["seed"] = args.seed
+    cfg = preset_config(args.preset, **overrides)
+    man = generate(cfg, args.out, workers=args.workers, progress=not args.quiet)
+    counts = {s: man["splits"][s]["instances"] for s in man["splits"]}
+    print(f"wrote {args.out}: {counts}")
+    return 0
+
+
+def _dataset_stats(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from .stats import dataset_stats, write_figure
+
+    st = dataset_stats(args.dir)
+    for s, v in st.items():
+        print(f"{s:12s} {v['instances']:7d} instances, {v['layouts']} layouts; maneuvers {v['maneuver']}; "
+              f"classes {v['class']}")
+        print(f"{'':12s} speed m/s p5/p50/p95 {[round(x, 2) for x in v['speed_mps']['p5_p50_p95']]}; "
+              f"curvature 1/m p5/p50/p95 {[round(x, 4) for x in v['curvature_per_m']['p5_p50_p95']]}")
+    fig = Path(args.figure) if args.figure else Path(args.dir) / "stats.png"
+    write_figure(st, fig)
+    print(f"wrote {fig}")
+    if args.json:
+        print(json.dumps(st))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="jam", description="intersection-jam: simulator and MHA-JAM predictor")
     sub = p.add_subparsers(dest="command", required=True)
@@ -63,6 +97,21 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--config", help='JSON object of WorldConfig fields, e.g. \'{"traffic": {"max_vehicles": 30}}\'')
     s.add_argument("--quiet", action="store_true")
     s.set_defaults(func=_simulate)
+    g = sub.add_parser("generate", help="generate a prediction dataset from rollouts (resumable)")
+    g.add_argument("--preset", default="default", help="small, default or nuscenes")
+    g.add_argument("--out", required=True, help="dataset folder")
+    g.add_argument("--workers", type=int, default=None, help="worker processes (default: one per core)")
+    g.add_argument("--seed", type=int, default=None)
+    g.add_argument("--config", help="JSON object of DatasetConfig fields overriding the preset")
+    g.add_argument("--quiet", action="store_true")
+    g.set_defaults(func=_generate)
+    d = sub.add_parser("dataset", help="inspect a generated dataset")
+    dsub = d.add_subparsers(dest="dataset_command", required=True)
+    st = dsub.add_parser("stats", help="counts by split, maneuver and class; speed and curvature; a figure")
+    st.add_argument("dir")
+    st.add_argument("--figure", help="PNG to write (default: DIR/stats.png)")
+    st.add_argument("--json", action="store_true", help="also print the statistics as JSON")
+    st.set_defaults(func=_dataset_stats)
     return p
 
 
@@ -70,7 +119,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except ValueError as e:  # configuration errors: one clear line, no traceback
+    except ValueError as e:  # configuration and dataset errors: one clear line, no traceback
         print(f"jam {args.command}: error: {e}", file=sys.stderr)
         return 2
 

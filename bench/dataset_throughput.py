@@ -1,0 +1,79 @@
+"""Dataset generation and loading throughput (issue: prediction datasets). Last line: JSON.
+
+    python bench/dataset_throughput.py [--preset nuscenes|default|small] [--keep DIR]
+
+Generates the preset with 2 worker processes into a temporary folder (or ``--keep DIR``), then
+reads the train split through a DataLoader with 2 workers, batch 32, rasters rebuilt on the fly at
+the dataset's resolution (0.5 m/px) and at 0.1 m/px. Targets: nuscenes generates in <= 5 min on 2
+cores and takes <= 1 GB; the loader delivers >= 5,000 samples/s at the default resolution.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
+
+import torch  # noqa: E402
+
+from training.datagen import generate, preset_config  # noqa: E402
+from training.dataset import PredictionDataset, collate  # noqa: E402
+
+
+def loader_rate(root: Path, batches: int, **kwargs) -> float:
+    ds = PredictionDataset(root, "train", **kwargs)
+    dl = torch.utils.data.DataLoader(ds, batch_size=32, shuffle=True, num_workers=2, collate_fn=collate,
+                                     generator=torch.Generator().manual_seed(0), persistent_workers=False)
+    it = iter(dl)
+    next(it)  # start the workers, build the rasterizers
+    n, t0 = 0, time.perf_counter()
+    for _ in range(batches):
+        try:
+            b = next(it)
+        except StopIteration:
+            it = iter(dl)
+            b = next(it)
+        n += len(b["future"])
+    return n / (time.perf_counter() - t0)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--preset", default="nuscenes")
+    ap.add_argument("--keep", help="generate into this folder and keep it")
+    ap.add_argument("--batches", type=int, default=300)
+    args = ap.parse_args()
+    cfg = preset_config(args.preset)
+    tmp = None
+    root = Path(args.keep) if args.keep else Path(tmp := tempfile.mkdtemp(prefix="jam-ds-"))
+    try:
+        t0 = time.perf_counter()
+        man = generate(cfg, root, workers=2, progress=True)
+        gen_s = time.perf_counter() - t0
+        n = sum(sp["instances"] for sp in man["splits"].values())
+        size = sum(p.stat().st_size for p in root.rglob("*.npz"))
+        print(f"generated {n} instances ({args.preset}) in {gen_s:.1f} s with 2 processes: "
+              f"{n / gen_s:.0f} instances/s; {size / 1e6:.1f} MB on disk, {size / n:.0f} bytes/instance")
+        r05 = loader_rate(root, args.batches)
+        print(f"loader, 2 workers, batch 32, 0.5 m/px rasters: {r05:.0f} samples/s")
+        r01 = loader_rate(root, max(20, args.batches // 10), raster={"meters_per_pixel": 0.1})
+        print(f"loader, 2 workers, batch 32, 0.1 m/px rasters: {r01:.0f} samples/s")
+        print(json.dumps({"preset": args.preset, "instances": n, "generation_s": gen_s,
+                          "instances_per_second": n / gen_s, "bytes_on_disk": size, "bytes_per_instance": size / n,
+                          "loader_samples_per_second": r05, "loader_samples_per_second_0p1": r01,
+                          "targets": {"nuscenes_generation_s": 300, "nuscenes_bytes": 1e9,
+                                      "loader_samples_per_second": 5000}}))
+    finally:
+        if tmp:
+            shutil.rmtree(tmp, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    main()

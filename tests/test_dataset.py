@@ -1,0 +1,195 @@
+import json
+import shutil
+
+import numpy as np
+import pytest
+import torch
+
+from training.datagen import (
+    SPLITS,
+    ManifestError,
+    build_shard,
+    generate,
+    layout_pools,
+    load_manifest,
+    preset_config,
+)
+from training.dataset import PredictionDataset, collate
+
+TINY = {"split_sizes": (120, 40, 40, 40), "episodes_per_shard": 1, "episode_s": 12.0,
+        "world": {"traffic": {"warmup_s": 20.0}}}
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    root = tmp_path_factory.mktemp("ds") / "tiny"
+    cfg = preset_config("small", **TINY)
+    man = generate(cfg, root, workers=1, progress=False)
+    return cfg, root, man
+
+
+def test_small_preset_generates_exact_split_sizes(tiny):
+    cfg, root, man = tiny
+    assert man["complete"]
+    for s, n in zip(SPLITS, cfg.split_sizes, strict=True):
+        assert man["splits"][s]["instances"] == n
+        assert len(PredictionDataset(root, s, with_raster=False)) == n
+
+
+def test_shards_round_trip_exactly(tiny):
+    cfg, root, man = tiny
+    sh = man["splits"]["val"]["shards"]["0"]
+    expect = build_shard(cfg, "val", 0)
+    with np.load(root / "val" / sh["file"]) as z:
+        assert set(z.files) == set(expect)
+        for k in expect:
+            np.testing.assert_array_equal(z[k], expect[k], err_msg=k)
+
+
+def test_splits_are_disjoint_by_episode_and_unseen_layouts_are_unseen(tiny):
+    cfg, root, man = tiny
+    seeds = {}
+    for s in SPLITS:
+        for sh in man["splits"][s]["shards"].values():
+            with np.load(root / s / sh["file"]) as z:
+                seeds.setdefault(s, set()).update(z["ep_seed"].tolist())
+    for a in SPLITS:
+        for b in SPLITS:
+            if a < b:
+                assert not seeds[a] & seeds[b], (a, b)
+    seen, unseen = layout_pools(cfg)
+    assert not set(seen) & set(unseen)
+    ds = PredictionDataset(root, "test_unseen", with_raster=False)
+    assert set(ds.layouts) <= set(unseen)
+    for s in ("train", "val", "test"):
+        assert set(PredictionDataset(root, s, with_raster=False).layouts) <= set(seen)
+
+
+def test_frame_conventions(tiny):
+    _, root, _ = tiny
+    ds = PredictionDataset(root, "train")
+    moving = 0
+    for i in range(len(ds)):
+        it = ds[i]
+        h, f = it["history"].numpy(), it["future"].numpy()
+        np.testing.assert_allclose(h[-1, :2], 0.0, atol=1e-4)  # the target at the origin at t_pred
+        v = h[-1, 2]
+        if v > 3.0:
+            moving += 1
+            assert f[0, 1] > 0.5 * v * 0.5  # heading +y: the next half second goes forward
+            assert abs(f[0, 0]) < 0.5 * abs(f[0, 1]) + 0.2
+            # the future continues the history smoothly: first future step ~ last history step
+            last = h[-1, :2] - h[-2, :2]
+            assert np.linalg.norm(f[0] - last) < 0.35 * np.linalg.norm(last) + 0.3
+        nb, m, c = it["neighbours"].numpy(), it["neighbour_mask"].numpy(), it["neighbour_class"].numpy()
+        assert (c[~m[:, -1]] == -1).all()
+        cur = nb[m[:, -1], -1, :2]  # neighbours are in the interaction space at t_pred
+        assert (np.abs(cur[:, 0]) <= 25.0).all() and (cur[:, 1] <= 40.0).all() and (cur[:, 1] >= -10.0).all()
+        r = it["raster"].numpy()
+        assert r.shape == (9, 100, 100) and r[6, 79:81, 49:51].max() == 255  # the target's own box
+        assert it["distance"].numpy()[79:81, 49:51].max() < 0.5  # it stands on the road
+    assert moving > 10
+
+
+def test_loader_workers_and_determinism(tiny):
+    _, root, _ = tiny
+    ds = PredictionDataset(root, "train")
+
+    def batches():
+        g = torch.Generator().manual_seed(3)
+        dl = torch.utils.data.DataLoader(ds, batch_size=16, shuffle=True, num_workers=2, collate_fn=collate,
+                                         generator=g)
+        return [b["future"] for b in dl]
+
+    a, b = batches(), batches()
+    assert len(a) == len(b) == (len(ds) + 15) // 16
+    for x, y in zip(a, b, strict=True):
+        torch.testing.assert_close(x, y)
+    flip = PredictionDataset(root, "train", augment_flip=True, seed=1)
+    mirrored = 0
+    for i in range(16):
+        a, b = flip[i], ds[i]
+        torch.testing.assert_close(a["future"][:, 1], b["future"][:, 1])
+        if a["future"][:, 0].equal(-b["future"][:, 0]) and not a["future"][:, 0].equal(b["future"][:, 0]):
+            mirrored += 1
+            assert a["raster"].equal(b["raster"].flip(-1))
+        else:
+            assert a["future"].equal(b["future"])
+    assert 0 < mirrored < 16  # about half, and reproducibly so:
+    assert flip[0]["future"].equal(PredictionDataset(root, "train", augment_flip=True, seed=1)[0]["future"])
+
+
+def test_bad_inputs_name_the_thing_at_fault(tiny, tmp_path):
+    cfg, root, man = tiny
+    with pytest.raises(ValueError, match="split 'tset' does not exist"):
+        PredictionDataset(root, "tset")
+    with pytest.raises(ManifestError, match="no manifest"):
+        PredictionDataset(tmp_path, "train")
+    bad = tmp_path / "copy"
+    shutil.copytree(root, bad)
+    shard = bad / "train" / man["splits"]["train"]["shards"]["0"]["file"]
+    data = bytearray(shard.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    shard.write_bytes(bytes(data))
+    with pytest.raises(ManifestError, match="shard-00000.npz: contents do not match"):
+        PredictionDataset(bad, "train")
+    shard.write_bytes(bytes(data[: len(data) // 3]))  # truncated
+    with pytest.raises(ManifestError, match="shard-00000.npz"):
+        PredictionDataset(bad, "train")
+    shard.unlink()
+    with pytest.raises(ManifestError, match="missing"):
+        PredictionDataset(bad, "train")
+    m = json.loads((bad / "manifest.json").read_text())
+    m["schema_version"] = 99
+    (bad / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(ManifestError, match="schema version 99"):
+        load_manifest(bad)
+    with pytest.raises(ManifestError, match="holds another dataset"):
+        generate(preset_config("small", **{**TINY, "seed": 5}), root, workers=1, progress=False)
+    with pytest.raises(ValueError, match="unknown preset"):
+        preset_config("huge")
+
+
+def test_interrupted_generation_resumes_to_the_same_result(tmp_path):
+    cfg = preset_config("small", **{**TINY, "split_sizes": (60, 20, 20, 20)})
+    a, b = tmp_path / "a", tmp_path / "b"
+    generate(cfg, a, workers=1, progress=False, max_shards=2)  # "interrupted" after two shards
+    assert not load_manifest(a).get("complete")
+    with pytest.raises(ManifestError, match="not finished"):
+        PredictionDataset(a, "train")
+    (a / "val" / ".shard-00009.npz.x.tmp").write_bytes(b"half-written")  # debris of a killed writer
+    ma = generate(cfg, a, workers=2, progress=False)
+    mb = generate(cfg, b, workers=1, progress=False)
+    for s in SPLITS:
+        assert ma["splits"][s] == mb["splits"][s]
+    files_a = sorted(p.relative_to(a).as_posix() for p in a.rglob("*.npz"))
+    files_b = sorted(p.relative_to(b).as_posix() for p in b.rglob("*.npz"))
+    assert files_a == files_b
+
+
+def test_batched_fetch_matches_single_items(tiny):
+    _, root, _ = tiny
+    for flip in (False, True):
+        ds = PredictionDataset(root, "val", augment_flip=flip, seed=4)
+        idx = [0, 5, 9, 17]
+        batch = ds.__getitems__(idx)
+        ref = collate([ds[i] for i in idx])
+        assert set(batch) == set(ref)
+        for k in ref:
+            assert batch[k].equal(ref[k]), k
+        assert collate(batch) is batch
+
+
+def test_cli_generate_and_stats(tiny, tmp_path, capsys):
+    from training.cli import main
+
+    _, root, _ = tiny
+    fig = tmp_path / "stats.png"
+    assert main(["dataset", "stats", str(root), "--figure", str(fig), "--json"]) == 0
+    out = capsys.readouterr().out
+    stats = json.loads(out.strip().splitlines()[-1])
+    assert stats["train"]["instances"] == 120 and sum(stats["val"]["maneuver"].values()) == 40
+    assert fig.stat().st_size > 1000
+    assert main(["generate", "--preset", "nuscenes", "--out", str(root), "--quiet"]) == 2
+    assert "holds another dataset" in capsys.readouterr().err
+    assert main(["generate", "--preset", "galaxy", "--out", str(tmp_path / "x"), "--quiet"]) == 2

@@ -1,0 +1,247 @@
+"""Loading prediction datasets for training: a torch ``Dataset`` that rebuilds each instance's raster
+and drivable-area distance map from its shard's stored geometry and tracks."""
+
+from __future__ import annotations
+
+import json
+import os
+import zipfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from envs.config import LayoutConfig, RasterConfig
+from envs.layout import Layout
+from envs.raster import Rasterizer
+
+from .datagen import SPLITS, ManifestError, _sha256, load_manifest
+
+__all__ = ["PredictionDataset", "collate"]
+
+
+class PredictionDataset(torch.utils.data.Dataset):
+    """Instances of one split of a generated dataset.
+
+    Each item is a dict of tensors (shapes for T = history samples, F = future steps, N = max
+    neighbours): ``history`` [T, 5], ``neighbours`` [N, T, 5], ``neighbour_mask`` [N, T] bool,
+    ``neighbour_class`` [N] (-1 padding), ``neighbour_cell`` [N, 2] (row, col on the ``grid`` over the
+    interaction space, -1 padding), ``future`` [F, 2], ``raster`` [9, H, W] uint8, ``distance``
+    [H, W] float32 (m to the drivable area), ``maneuver``, ``agent_class``; all in the target frame.
+
+    Arguments: ``root`` (a folder written by :func:`training.datagen.generate`), ``split``,
+    ``raster`` (a :class:`RasterConfig` or dict; default: the dataset's), ``grid`` (M, N),
+    ``verify`` (check every shard's hash on opening), ``with_raster``, and augmentation off by
+    default: ``augment_flip`` (mirror left/right with probability 0.5, seeded by ``seed`` and the
+    index, so an epoch is reproducible).
+    """
+
+    def __init__(self, root: str | os.PathLike, split: str, *, raster: RasterConfig | dict | None = None,
+                 grid: tuple[int, int] = (28, 28), verify: bool = True, with_raster: bool = True,
+                 augment_flip: bool = False, seed: int = 0):
+        if split not in SPLITS:
+            raise ValueError(f"split {split!r} does not exist; splits: {', '.join(SPLITS)}")
+        self.root = Path(root)
+        man = load_manifest(self.root)
+        if not man.get("complete"):
+            raise ManifestError(f"{self.root}: generation has not finished (rerun `jam generate` to resume)")
+        self.manifest = man
+        cfg = man["config"]
+        if raster is None:
+            raster = RasterConfig.from_dict(cfg["world"]["raster"])
+        elif isinstance(raster, dict):
+            raster = RasterConfig.from_dict(raster)
+        self.raster_config = raster
+        if not (isinstance(grid, (tuple, list)) and len(grid) == 2 and all(isinstance(g, int) and g > 0 for g in grid)):
+            raise ValueError(f"grid must be two positive integers (M, N), got {grid!r}")
+        self.grid = tuple(grid)
+        self.with_raster = with_raster
+        self.augment_flip = augment_flip
+        self.seed = seed
+        self._load(man["splits"][split], split, verify)
+        self._rasterizers: dict[int, Rasterizer] = {}
+        self._by_layout: dict[LayoutConfig, Rasterizer] = {}
+        if with_raster and raster.meters_per_pixel >= 0.25:
+            # build every layout's static layers now (~1 MB each at 0.5 m/px), so DataLoader
+            # workers inherit them instead of each rebuilding them; finer rasters are built lazily
+            for ep in range(len(self.layouts)):
+                self._rasterizer(ep)
+
+    # ------------------------------------------------------------------------------------------
+    def _load(self, sp: dict, split: str, verify: bool) -> None:
+        inst: dict[str, list] = {}
+        tracks: dict[str, list] = {}
+        self.layouts: list[LayoutConfig] = []
+        ep_base = []
+        sample_base = 0
+        for key in sorted(sp["shards"], key=int):
+            sh = sp["shards"][key]
+            path = self.root / split / sh["file"]
+            if not path.exists():
+                raise ManifestError(f"{path}: shard listed in the manifest is missing")
+            if verify and _sha256(path) != sh["sha256"]:
+                raise ManifestError(f"{path}: contents do not match the manifest's hash (altered or truncated)")
+            try:
+                with np.load(path, allow_pickle=False) as z:
+                    a = {k: z[k] for k in z.files}
+            except (zipfile.BadZipFile, ValueError, OSError, EOFError) as e:
+                raise ManifestError(f"{path}: unreadable shard ({e})") from e
+            use = sh["used"]
+            n_samples = a["trk_id"].shape[0]
+            ep_off = len(self.layouts)
+            self.layouts += [LayoutConfig.from_dict(json.loads(s)) for s in a["ep_layout"]]
+            for k, v in a.items():
+                if k.startswith("inst_"):
+                    inst.setdefault(k[5:], []).append(v[:use])
+                elif k.startswith("trk_"):
+                    tracks.setdefault(k[4:], []).append(v)
+            inst.setdefault("_sample_base", []).append(np.full(use, sample_base, np.int64))
+            inst.setdefault("_ep_base", []).append(np.full(use, ep_off, np.int64))
+            ep_base.append(ep_off)
+            sample_base += n_samples
+        if not inst:
+            raise ManifestError(f"{self.root}: split {split!r} has no shards")
+        K = max(t.shape[1] for t in tracks["vsig"])
+        for key in ("vsig", "psig"):
+            tracks[key] = [np.pad(t, ((0, 0), (0, K - t.shape[1]))) for t in tracks[key]]
+        self.inst = {k: np.concatenate(v) for k, v in inst.items()}
+        self.tracks = {k: np.concatenate(v) for k, v in tracks.items()}
+        self.sample_index = self.inst["k"] + self.inst["_sample_base"]
+        self.episode_index = self.inst["episode"] + self.inst["_ep_base"]
+        self.T = self.inst["hist"].shape[1]
+
+    def __len__(self) -> int:
+        return len(self.sample_index)
+
+    def _rasterizer(self, ep: int) -> Rasterizer:
+        r = self._rasterizers.get(ep)
+        if r is None:
+            lay = self.layouts[ep]
+            r = self._by_layout.get(lay)  # episodes share layouts: share rasterizers
+            if r is None:
+                r = self._by_layout[lay] = Rasterizer(Layout(lay), self.raster_config)
+            self._rasterizers[ep] = r
+        return r
+
+    def cells(self, xy: np.ndarray) -> np.ndarray:
+        """Grid cell (row, col) of target-frame points [..., 2] on the (M, N) grid over the
+        interaction space (row 0 farthest ahead, like the raster)."""
+        rc = self.raster_config
+        M, N = self.grid
+        row = np.floor((rc.ahead_m - xy[..., 1]) / ((rc.ahead_m + rc.behind_m) / M))
+        col = np.floor((xy[..., 0] + rc.side_m) / (2 * rc.side_m / N))
+        return np.stack((np.clip(row, 0, M - 1), np.clip(col, 0, N - 1)), -1).astype(np.int64)
+
+    def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
+        if not 0 <= i < len(self):
+            raise IndexError(f"index {i} out of range for {len(self)} instances")
+        I = self.inst
+        hist = I["hist"][i].copy()
+        nb = I["nb_hist"][i].copy()
+        fut = I["future"][i].copy()
+        mask = I["nb_mask"][i]
+        cls = I["nb_cls"][i]
+        flip = False
+        if self.augment_flip:
+            flip = bool(np.random.default_rng((self.seed, i)).random() < 0.5)
+            if flip:  # mirror x (and the yaw rates) in the target frame
+                for arr in (hist, nb):
+                    arr[..., 0] *= -1
+                    arr[..., 4] *= -1
+                fut[..., 0] *= -1
+        cell = np.where((cls >= 0)[:, None], self.cells(nb[:, -1, :2]), -1)
+        item = {
+            "history": torch.from_numpy(hist), "neighbours": torch.from_numpy(nb),
+            "neighbour_mask": torch.from_numpy(mask.copy()), "neighbour_class": torch.from_numpy(cls.astype(np.int64)),
+            "neighbour_cell": torch.from_numpy(cell), "future": torch.from_numpy(fut),
+            "maneuver": torch.tensor(int(I["maneuver"][i])), "agent_class": torch.tensor(int(I["cls"][i])),
+        }
+        if self.with_raster:
+            ras, dist = self.raster(i)
+            if flip:
+                ras, dist = ras[:, :, ::-1].copy(), dist[:, ::-1].copy()
+            item["raster"] = torch.from_numpy(ras)
+            item["distance"] = torch.from_numpy(dist)
+        return item
+
+    def __getitems__(self, indices: list[int]) -> dict[str, torch.Tensor]:
+        """A whole batch at once (the DataLoader calls this when it exists): the same fields as
+        :meth:`__getitem__` stacked on a leading batch dimension, built with array indexing so the
+        per-sample Python work is only the raster."""
+        idx = np.asarray(indices, dtype=np.int64)
+        if len(idx) and (idx.min() < 0 or idx.max() >= len(self)):
+            raise IndexError(f"indices out of range for {len(self)} instances")
+        I = self.inst
+        hist, nb, fut = I["hist"][idx], I["nb_hist"][idx], I["future"][idx]
+        mask, cls = I["nb_mask"][idx], I["nb_cls"][idx]
+        flip = np.zeros(len(idx), bool)
+        if self.augment_flip:
+            flip = np.array([np.random.default_rng((self.seed, int(i))).random() < 0.5 for i in idx], bool)
+            sign = np.where(flip, -1.0, 1.0).astype(np.float32)
+            for arr in (hist, nb):
+                arr[..., 0] *= sign.reshape(-1, *([1] * (arr.ndim - 2)))
+                arr[..., 4] *= sign.reshape(-1, *([1] * (arr.ndim - 2)))
+            fut[..., 0] *= sign[:, None]
+        cell = np.where((cls >= 0)[..., None], self.cells(nb[:, :, -1, :2]), -1)
+        batch = {
+            "history": torch.from_numpy(hist), "neighbours": torch.from_numpy(nb),
+            "neighbour_mask": torch.from_numpy(mask), "neighbour_class": torch.from_numpy(cls.astype(np.int64)),
+            "neighbour_cell": torch.from_numpy(cell), "future": torch.from_numpy(fut),
+            "maneuver": torch.from_numpy(I["maneuver"][idx].astype(np.int64)),
+            "agent_class": torch.from_numpy(I["cls"][idx].astype(np.int64)),
+        }
+        if self.with_raster:
+            rc = self.raster_config
+            ras = np.empty((len(idx), 9, rc.height, rc.width), np.uint8)
+            dist = np.empty((len(idx), rc.height, rc.width), np.float32)
+            for b, i in enumerate(idx):
+                self.raster(int(i), out=ras[b], distance_out=dist[b])
+                if flip[b]:
+                    ras[b] = ras[b, :, :, ::-1]
+                    dist[b] = dist[b, :, ::-1]
+            batch["raster"] = torch.from_numpy(ras)
+            batch["distance"] = torch.from_numpy(dist)
+        return batch
+
+    def raster(self, i: int, out: np.ndarray | None = None,
+               distance_out: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """The raster [9, H, W] and drivable distance map [H, W] of instance ``i``, rebuilt from the
+        stored geometry (the layout) and tracks (agents with faded history, signals)."""
+        ep = int(self.episode_index[i])
+        r = self._rasterizer(ep)
+        k = int(self.sample_index[i])
+        T, tr = self.T, self.tracks
+        sl = slice(k - T + 1, k + 1)
+        ids = tr["id"][sl]
+        valid = (ids == ids[-1][None, :]) & (ids[-1] >= 0)[None, :]
+        narm = len(self.layouts[ep].arm_angles_deg)
+        r.set_signals(tr["vsig"][k, :narm], tr["psig"][k, :narm])
+        origin = self.inst["origin"][i]
+        heading = float(self.inst["heading"][i])
+        ras = np.empty((9, r.height, r.width), np.uint8) if out is None else out
+        r.render_trusted(origin, heading, np.ascontiguousarray(tr["pos"][sl]),
+                         np.ascontiguousarray(tr["heading"][sl], dtype=np.float64), valid,
+                         tr["length"][k].astype(np.float64), tr["width"][k].astype(np.float64), tr["cls"][k],
+                         int(self.inst["slot"][i]), ras)
+        return ras, r.drivable_distance(origin, heading, out=distance_out)
+
+
+def collate(items: list[dict[str, torch.Tensor]] | dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """Stack a list of items into a batch (every field has a fixed shape); a batch made by
+    :meth:`PredictionDataset.__getitems__` passes through."""
+    if isinstance(items, dict):
+        return items
+    return {k: torch.stack([it[k] for it in items]) for k in items[0]}
+
+
+def dataset_summary(root: str | os.PathLike) -> dict[str, Any]:
+    """Counts by split, maneuver and class (no rasters are built)."""
+    out = {}
+    for s in SPLITS:
+        ds = PredictionDataset(root, s, with_raster=False, verify=False)
+        out[s] = {"instances": len(ds),
+                  "maneuver": np.bincount(ds.inst["maneuver"], minlength=4).tolist(),
+                  "class": np.bincount(ds.inst["cls"], minlength=4).tolist(),
+                  "layouts": len(set(ds.layouts))}
+    return out

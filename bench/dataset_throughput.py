@@ -27,9 +27,9 @@ from training.datagen import generate, preset_config  # noqa: E402
 from training.dataset import PredictionDataset, collate  # noqa: E402
 
 
-def loader_rate(root: Path, batches: int, **kwargs) -> float:
+def loader_rate(root: Path, batches: int, workers: int = 2, **kwargs) -> float:
     ds = PredictionDataset(root, "train", **kwargs)
-    dl = torch.utils.data.DataLoader(ds, batch_size=32, shuffle=True, num_workers=2, collate_fn=collate,
+    dl = torch.utils.data.DataLoader(ds, batch_size=32, shuffle=True, num_workers=workers, collate_fn=collate,
                                      generator=torch.Generator().manual_seed(0), persistent_workers=False)
     it = iter(dl)
     next(it)  # start the workers, build the rasterizers
@@ -65,9 +65,14 @@ def main() -> None:
         print(f"loader, 2 workers, batch 32, 0.5 m/px rasters: {r05:.0f} samples/s")
         r01 = loader_rate(root, max(20, args.batches // 10), raster={"meters_per_pixel": 0.1})
         print(f"loader, 2 workers, batch 32, 0.1 m/px rasters: {r01:.0f} samples/s")
+        r0 = loader_rate(root, args.batches, workers=0)
+        print(f"loader in the main process (batched fetch), batch 32, 0.5 m/px: {r0:.0f} samples/s")
+        ipc = loader_rate(root, args.batches, with_raster=False)
+        print(f"loader, 2 workers, no rasters (the worker hand-over alone): {ipc:.0f} samples/s")
         print(json.dumps({"preset": args.preset, "instances": n, "generation_s": gen_s,
                           "instances_per_second": n / gen_s, "bytes_on_disk": size, "bytes_per_instance": size / n,
                           "loader_samples_per_second": r05, "loader_samples_per_second_0p1": r01,
+                          "loader_samples_per_second_in_process": r0, "loader_samples_per_second_no_raster": ipc,
                           "targets": {"nuscenes_generation_s": 300, "nuscenes_bytes": 1e9,
                                       "loader_samples_per_second": 5000}}))
     finally:

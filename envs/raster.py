@@ -253,6 +253,7 @@ class Rasterizer:
         self._vstate = np.zeros(self.num_arms, np.int64)
         self._pstate = np.zeros(self.num_arms, np.int64)
         self.vehicle_signal_redraws = 0
+        self._signal_cache: dict[tuple, np.ndarray] = {}
         self.pedestrian_signal_redraws = 0
 
         # warp sources: two interleaved 3-channel groups
@@ -368,18 +369,32 @@ class Rasterizer:
         v = self._check_state(vehicle_state, "vehicle_state")
         p = self._check_state(pedestrian_state, "pedestrian_state")
         if not np.array_equal(v, self._vstate):
-            items = [([poly], VEHICLE_SIGNAL_VALUES[v[a]]) for a, poly in enumerate(self._stop_polys) if v[a]]
-            self._group1[self._roi + (1,)] = self._fill(self._roi_shape, items, self._roi_origin)
+            key = ("v", v.tobytes())
+            layer = self._signal_cache.get(key)
+            if layer is None:  # drawn once per state (a dataset loader jumps between states)
+                items = [([poly], VEHICLE_SIGNAL_VALUES[v[a]]) for a, poly in enumerate(self._stop_polys) if v[a]]
+                layer = self._cache_signal(key, self._fill(self._roi_shape, items, self._roi_origin))
+                self.vehicle_signal_redraws += 1
+            self._group1[self._roi + (1,)] = layer
             self._vstate = v
-            self.vehicle_signal_redraws += 1
         if not np.array_equal(p, self._pstate):
-            items = [([poly], PEDESTRIAN_SIGNAL_VALUES[p[arm]])
-                     for arm, poly in zip(self._cross_arm, self._cross_polys, strict=True) if p[arm]]
-            layer = self._fill(self._roi_shape, items, self._roi_origin)
-            layer[self._group0[self._roi + (2,)] == 0] = 0  # exactly on the crosswalk layer
+            key = ("p", p.tobytes())
+            layer = self._signal_cache.get(key)
+            if layer is None:
+                items = [([poly], PEDESTRIAN_SIGNAL_VALUES[p[arm]])
+                         for arm, poly in zip(self._cross_arm, self._cross_polys, strict=True) if p[arm]]
+                layer = self._fill(self._roi_shape, items, self._roi_origin)
+                layer[self._group0[self._roi + (2,)] == 0] = 0  # exactly on the crosswalk layer
+                layer = self._cache_signal(key, layer)
+                self.pedestrian_signal_redraws += 1
             self._group1[self._roi + (2,)] = layer
             self._pstate = p
-            self.pedestrian_signal_redraws += 1
+
+    def _cache_signal(self, key, layer: np.ndarray) -> np.ndarray:
+        if len(self._signal_cache) >= 64:  # a few dozen states per junction; bound it anyway
+            self._signal_cache.pop(next(iter(self._signal_cache)))
+        self._signal_cache[key] = layer
+        return layer
 
     def _check_state(self, state, name: str) -> np.ndarray:
         s = np.asarray(state)

@@ -67,6 +67,7 @@ class PredictionDataset(torch.utils.data.Dataset):
             # workers inherit them instead of each rebuilding them; finer rasters are built lazily
             for ep in range(len(self.layouts)):
                 self._rasterizer(ep)
+            self._prewarm_signals()
 
     # ------------------------------------------------------------------------------------------
     def _load(self, sp: dict, split: str, verify: bool) -> None:
@@ -74,6 +75,7 @@ class PredictionDataset(torch.utils.data.Dataset):
         tracks: dict[str, list] = {}
         self.layouts: list[LayoutConfig] = []
         ep_base = []
+        samples_per_episode: list[int] = []
         sample_base = 0
         for key in sorted(sp["shards"], key=int):
             sh = sp["shards"][key]
@@ -91,6 +93,7 @@ class PredictionDataset(torch.utils.data.Dataset):
             n_samples = a["trk_id"].shape[0]
             ep_off = len(self.layouts)
             self.layouts += [LayoutConfig.from_dict(json.loads(s)) for s in a["ep_layout"]]
+            samples_per_episode.extend(a["ep_samples"].tolist())
             for k, v in a.items():
                 if k.startswith("inst_"):
                     inst.setdefault(k[5:], []).append(v[:use])
@@ -110,6 +113,22 @@ class PredictionDataset(torch.utils.data.Dataset):
         self.sample_index = self.inst["k"] + self.inst["_sample_base"]
         self.episode_index = self.inst["episode"] + self.inst["_ep_base"]
         self.T = self.inst["hist"].shape[1]
+        self._samples_per_episode = np.asarray(samples_per_episode, np.int64)
+
+    def _prewarm_signals(self) -> None:
+        """Draw every signal state that occurs in this split once, in this process, so DataLoader
+        workers start with the rasterizers' signal caches full."""
+        tr = self.tracks
+        ep_of_sample = np.repeat(np.arange(len(self.layouts)), self._samples_per_episode)
+        seen = set()
+        for k in range(len(ep_of_sample)):
+            ep = int(ep_of_sample[k])
+            key = (self.layouts[ep], tr["vsig"][k].tobytes(), tr["psig"][k].tobytes())
+            if key in seen:
+                continue
+            seen.add(key)
+            narm = len(self.layouts[ep].arm_angles_deg)
+            self._rasterizer(ep).set_signals(tr["vsig"][k, :narm], tr["psig"][k, :narm])
 
     def __len__(self) -> int:
         return len(self.sample_index)

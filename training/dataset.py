@@ -110,6 +110,8 @@ class PredictionDataset(torch.utils.data.Dataset):
             tracks[key] = [np.pad(t, ((0, 0), (0, K - t.shape[1]))) for t in tracks[key]]
         self.inst = {k: np.concatenate(v) for k, v in inst.items()}
         self.tracks = {k: np.concatenate(v) for k, v in tracks.items()}
+        for k in ("heading", "length", "width"):  # the rasterizer's dtypes, converted once
+            self.tracks[k] = self.tracks[k].astype(np.float64)
         self.sample_index = self.inst["k"] + self.inst["_sample_base"]
         self.episode_index = self.inst["episode"] + self.inst["_ep_base"]
         self.T = self.inst["hist"].shape[1]
@@ -239,10 +241,8 @@ class PredictionDataset(torch.utils.data.Dataset):
         origin = self.inst["origin"][i]
         heading = float(self.inst["heading"][i])
         ras = np.empty((9, r.height, r.width), np.uint8) if out is None else out
-        r.render_trusted(origin, heading, np.ascontiguousarray(tr["pos"][sl]),
-                         np.ascontiguousarray(tr["heading"][sl], dtype=np.float64), valid,
-                         tr["length"][k].astype(np.float64), tr["width"][k].astype(np.float64), tr["cls"][k],
-                         int(self.inst["slot"][i]), ras)
+        r.render_trusted(origin, heading, tr["pos"][sl], tr["heading"][sl], valid, tr["length"][k], tr["width"][k],
+                         tr["cls"][k], int(self.inst["slot"][i]), ras)
         return ras, r.drivable_distance(origin, heading, out=distance_out)
 
 

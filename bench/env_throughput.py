@@ -26,6 +26,7 @@ import gymnasium as gym  # noqa: E402
 import numpy as np  # noqa: E402
 
 import envs  # noqa: E402,F401
+from envs.intersection_env import IntersectionConfig  # noqa: E402
 
 
 def run_blocks(env, steps: int, blocks: int, sim_dt: float) -> tuple[float, float]:
@@ -54,7 +55,7 @@ def ours(steps: int, blocks: int, **config) -> dict:
 
 def ours_async(steps: int, blocks: int) -> dict:
     vec = gym.make_vec("jam/Intersection-v0", num_envs=2, vectorization_mode="async")
-    sim_dt = 1.0 / vec.env_fns[0]().unwrapped.config.policy_hz if hasattr(vec, "env_fns") else 0.5
+    sim_dt = 1.0 / IntersectionConfig().policy_hz
     vec.reset(seed=0)
     vec.action_space.seed(0)
     rates = []

@@ -114,6 +114,27 @@ def check_render_mode(render_mode: str | None, metadata: dict) -> str | None:
     return render_mode
 
 
+def fresh_world(world: World | None, cfg: WorldConfig, seed: int) -> World:
+    """``world`` reset with ``seed``, or a new world if there is none yet."""
+    if world is None:
+        return World(cfg, seed=seed)
+    world.reset(seed=seed)
+    return world
+
+
+def align_to_sample(world: World, learners: list[Learner]) -> None:
+    """Step, with the learning vehicles coasting under their controllers, to the next 2 Hz sample,
+    so that freshly placed vehicles have one (they never do at the moment they are placed); their
+    progress and contact baselines start there."""
+    k = (-world.step_count) % world.config.steps_per_sample
+    for ln in learners:
+        world.command(ln.slot, 0.0, 0.0)
+    world.step(k if k else world.config.steps_per_sample)
+    for ln in learners:
+        ln.s_prev = float(world.s[ln.slot])
+        ln.n_contacts = len(world.contacts)
+
+
 class Learner:
     """Bookkeeping of one learning vehicle: spawn, command, reward terms, end of its episode."""
 
@@ -277,31 +298,16 @@ class IntersectionEnv(gym.Env):
         super().reset(seed=seed)
         fresh = seed is not None or self.world is None or self._episodes >= self.config.episodes_per_world
         if fresh:
-            world_seed = int(self.np_random.integers(2**31 - 1))
-            if self.world is None:
-                self.world = World(self.config.world, seed=world_seed)
-            else:
-                self.world.reset(seed=world_seed)
+            self.world = fresh_world(self.world, self.config.world, int(self.np_random.integers(2**31 - 1)))
             self._renderer = None
             self._episodes = 0
         self._episodes += 1
         self._learner.spawn(self.world, self.np_random, fresh)
-        self._align_to_sample()
+        align_to_sample(self.world, [self._learner])
         self._finished = False
         self._elapsed = 0.0
         obs = self._observe()
         return obs, self._learner.reset_info()
-
-    def _align_to_sample(self) -> None:
-        """Step (with the ego coasting under its controller) until the next 2 Hz sample."""
-        w = self.world
-        k = (-w.step_count) % w.config.steps_per_sample
-        if k == 0 and w.hist_id[w.hist_ptr, self._learner.slot] == w.agent_id[self._learner.slot]:
-            return
-        w.command(self._learner.slot, 0.0, 0.0)
-        w.step(k if k else w.config.steps_per_sample)
-        self._learner.s_prev = float(w.s[self._learner.slot])
-        self._learner.n_contacts = len(w.contacts)
 
     def step(self, action):
         if self._finished:

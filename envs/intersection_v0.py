@@ -21,7 +21,14 @@ from gymnasium import spaces
 from pettingzoo import ParallelEnv
 from pettingzoo.utils.conversions import parallel_to_aec
 
-from .intersection_env import IntersectionConfig, Learner, action_space, check_render_mode
+from .intersection_env import (
+    IntersectionConfig,
+    Learner,
+    action_space,
+    align_to_sample,
+    check_render_mode,
+    fresh_world,
+)
 from .observations import build_observation, observation_space
 from .world import World
 
@@ -68,31 +75,16 @@ class raw_env(ParallelEnv):  # noqa: N801  (PettingZoo's module convention)
     def reset(self, seed: int | None = None, options: dict | None = None):
         if seed is not None:
             self._rng = np.random.default_rng(seed)
-        world_seed = int(self._rng.integers(2**31 - 1))
-        if self.world is None:
-            self.world = World(self.config.world, seed=world_seed)
-        else:
-            self.world.reset(seed=world_seed)
+        self.world = fresh_world(self.world, self.config.world, int(self._rng.integers(2**31 - 1)))
         self._renderer = None
         for a in self.possible_agents:
             self._learners[a].spawn(self.world, self._rng, fresh=True)
         self.agents = list(self.possible_agents)
-        self._align_to_sample()
+        align_to_sample(self.world, [self._learners[a] for a in self.agents])
         self._elapsed = 0.0
         obs = {a: self._observe(a) for a in self.agents}
         infos = {a: self._learners[a].reset_info() for a in self.agents}
         return obs, infos
-
-    def _align_to_sample(self) -> None:
-        w = self.world
-        k = (-w.step_count) % w.config.steps_per_sample
-        for a in self.agents:
-            w.command(self._learners[a].slot, 0.0, 0.0)
-        w.step(k if k else w.config.steps_per_sample)
-        for a in self.agents:
-            ln = self._learners[a]
-            ln.s_prev = float(w.s[ln.slot])
-            ln.n_contacts = len(w.contacts)
 
     def step(self, actions: dict[str, Any]):
         if not self.agents:

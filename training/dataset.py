@@ -7,7 +7,6 @@ import json
 import os
 import zipfile
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import torch
@@ -74,7 +73,6 @@ class PredictionDataset(torch.utils.data.Dataset):
         inst: dict[str, list] = {}
         tracks: dict[str, list] = {}
         self.layouts: list[LayoutConfig] = []
-        ep_base = []
         samples_per_episode: list[int] = []
         sample_base = 0
         for key in sorted(sp["shards"], key=int):
@@ -101,7 +99,6 @@ class PredictionDataset(torch.utils.data.Dataset):
                     tracks.setdefault(k[4:], []).append(v)
             inst.setdefault("_sample_base", []).append(np.full(use, sample_base, np.int64))
             inst.setdefault("_ep_base", []).append(np.full(use, ep_off, np.int64))
-            ep_base.append(ep_off)
             sample_base += n_samples
         if not inst:
             raise ManifestError(f"{self.root}: split {split!r} has no shards")
@@ -253,14 +250,3 @@ def collate(items: list[dict[str, torch.Tensor]] | dict[str, torch.Tensor]) -> d
         return items
     return {k: torch.stack([it[k] for it in items]) for k in items[0]}
 
-
-def dataset_summary(root: str | os.PathLike) -> dict[str, Any]:
-    """Counts by split, maneuver and class (no rasters are built)."""
-    out = {}
-    for s in SPLITS:
-        ds = PredictionDataset(root, s, with_raster=False, verify=False)
-        out[s] = {"instances": len(ds),
-                  "maneuver": np.bincount(ds.inst["maneuver"], minlength=4).tolist(),
-                  "class": np.bincount(ds.inst["cls"], minlength=4).tolist(),
-                  "layouts": len(set(ds.layouts))}
-    return out

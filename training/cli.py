@@ -83,6 +83,54 @@ def _dataset_stats(args: argparse.Namespace) -> int:
     return 0
 
 
+def _parse_sets(pairs: list[str] | None) -> dict:
+    """``--set key=value`` pairs (value parsed as JSON, else a string); dotted keys nest."""
+    out: dict = {}
+    for pair in pairs or []:
+        key, sep, raw = pair.partition("=")
+        if not sep or not key:
+            raise ValueError(f"--set {pair!r}: expected KEY=VALUE")
+        try:
+            val = json.loads(raw)
+        except json.JSONDecodeError:
+            val = raw
+        d = out
+        *parents, leaf = key.split(".")
+        for p in parents:
+            d = d.setdefault(p, {})
+            if not isinstance(d, dict):
+                raise ValueError(f"--set {pair!r}: {p!r} is set twice, as a value and as a group")
+        d[leaf] = val
+    return out
+
+
+def _train(args: argparse.Namespace) -> int:
+    from .train import train, train_config
+
+    cfg = train_config(args.config, **_parse_sets(args.set))
+    out = args.out or f"runs/{args.model}"
+    summary = train(args.data, args.model, cfg, out, device=args.device, resume=args.resume or False,
+                    progress=not args.quiet)
+    if int(__import__("os").environ.get("RANK", "0")) == 0:
+        print(json.dumps(summary))
+    return 0
+
+
+def _evaluate(args: argparse.Namespace) -> int:
+    from .evaluate import TABLE1_METRICS, evaluate
+
+    rep = evaluate(args.data, [m for m in args.models.split(",")], args.out, split=args.split, runs=args.runs,
+                   device=args.device, batch_size=args.batch_size, workers=args.workers,
+                   max_instances=args.max_instances, progress=not args.quiet)
+    w = max(len(n) for n in rep["table1"]) + 2
+    print(f"Table I on {rep['split']} ({rep['instances']} instances)")
+    print(" " * w + " ".join(f"{m:>13s}" for m in TABLE1_METRICS))
+    for name, v in rep["table1"].items():
+        print(f"{name:<{w}s}" + " ".join(f"{v[m]:13.3f}" for m in TABLE1_METRICS))
+    print(f"wrote {args.out}/table1.md, table1.json, curves.json, metrics_vs_k.png")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="jam", description="intersection-jam: simulator and MHA-JAM predictor")
     sub = p.add_subparsers(dest="command", required=True)
@@ -112,6 +160,31 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--figure", help="PNG to write (default: DIR/stats.png)")
     st.add_argument("--json", action="store_true", help="also print the statistics as JSON")
     st.set_defaults(func=_dataset_stats)
+    t = sub.add_parser("train", help="train a predictor (MTP, Multipath, CoverNet, ...) on a generated dataset")
+    t.add_argument("--data", required=True, help="dataset folder (from `jam generate`)")
+    t.add_argument("--model", required=True, help="mtp, multipath or covernet")
+    t.add_argument("--config", default="default", help="training preset (default, tiny, paper) or a JSON file")
+    t.add_argument("--set", action="append", metavar="KEY=VALUE",
+                   help="override a TrainConfig field (JSON value; dotted keys nest: model.modes=8)")
+    t.add_argument("--out", help="run folder (default: runs/MODEL)")
+    t.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N or auto")
+    t.add_argument("--resume", nargs="?", const=True, metavar="CHECKPOINT",
+                   help="continue from OUT/last.pt (or the given checkpoint)")
+    t.add_argument("--quiet", action="store_true")
+    t.set_defaults(func=_train)
+    e = sub.add_parser("evaluate", help="Table I (nuScenes metrics) for baselines and trained runs on one split")
+    e.add_argument("--data", required=True, help="dataset folder")
+    e.add_argument("--split", default="test", help="train, val, test or test_unseen")
+    e.add_argument("--models", default="cv,oracle", help="comma-separated: cv, oracle, run names under --runs, "
+                   "or run folders")
+    e.add_argument("--runs", default="runs", help="where bare run names are looked up (default: runs/)")
+    e.add_argument("--out", default="results", help="report folder")
+    e.add_argument("--device", default="cpu")
+    e.add_argument("--batch-size", type=int, default=64)
+    e.add_argument("--workers", type=int, default=2, help="DataLoader worker processes")
+    e.add_argument("--max-instances", type=int, default=0, help="evaluate the first N instances only (0: all)")
+    e.add_argument("--quiet", action="store_true")
+    e.set_defaults(func=_evaluate)
     return p
 
 

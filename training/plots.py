@@ -1,0 +1,72 @@
+"""Small line charts drawn with OpenCV (already a dependency), so reports need no plotting library."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+
+__all__ = ["line_panels", "PALETTE"]
+
+#: RGB colours, one per series (Tableau 10)
+PALETTE = [(31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189), (140, 86, 75),
+           (227, 119, 194), (127, 127, 127), (188, 189, 34), (23, 190, 207)]
+
+
+def _nice_ticks(lo: float, hi: float, n: int = 5) -> list[float]:
+    if not (math.isfinite(lo) and math.isfinite(hi)) or hi <= lo:
+        hi = lo + 1.0
+    step = (hi - lo) / n
+    mag = 10 ** math.floor(math.log10(step))
+    step = min((m * mag for m in (1, 2, 2.5, 5, 10) if m * mag >= step), default=10 * mag)
+    start = math.floor(lo / step) * step
+    return [start + i * step for i in range(int(math.ceil((hi - start) / step)) + 1)]
+
+
+def line_panels(panels: Sequence[tuple[str, str]], series: dict[str, dict[str, float]], xs: Sequence[int],
+                panel_size: tuple[int, int] = (420, 320)) -> np.ndarray:
+    """RGB uint8 image of side-by-side panels. ``panels``: (title, key pattern with ``{}`` for x);
+    ``series``: name -> {key: value}; each panel plots ``series[name][pattern.format(x)]`` against x,
+    with a shared legend below."""
+    import cv2
+
+    W, H = panel_size
+    legend_h = 24 * ((len(series) + 3) // 4) + 10
+    img = np.full((H + legend_h, W * len(panels), 3), 255, np.uint8)
+    font, black, grey = cv2.FONT_HERSHEY_SIMPLEX, (0, 0, 0), (200, 200, 200)
+    left, right, top, bottom = 55, 15, 30, 40
+    for p, (title, pattern) in enumerate(panels):
+        x0 = p * W
+        vals = [series[s][pattern.format(x)] for s in series for x in xs]
+        ticks = _nice_ticks(min(0.0, min(vals)), max(vals) * 1.05 if max(vals) > 0 else 1.0)
+        ylo, yhi = ticks[0], ticks[-1]
+
+        def px(x, y, x0=x0, ylo=ylo, yhi=yhi):
+            u = x0 + left + (x - xs[0]) / max(xs[-1] - xs[0], 1) * (W - left - right)
+            v = top + (1 - (y - ylo) / (yhi - ylo)) * (H - top - bottom)
+            return int(round(u)), int(round(v))
+
+        cv2.putText(img, title, (x0 + left, 20), font, 0.5, black, 1, cv2.LINE_AA)
+        for t in ticks:
+            a, b = px(xs[0], t), px(xs[-1], t)
+            cv2.line(img, a, b, grey, 1)
+            cv2.putText(img, f"{t:g}", (x0 + 5, a[1] + 4), font, 0.38, black, 1, cv2.LINE_AA)
+        for x in xs:
+            if x in (xs[0], xs[-1]) or x % 5 == 0:
+                u, v = px(x, ylo)
+                cv2.putText(img, str(x), (u - 5, v + 16), font, 0.38, black, 1, cv2.LINE_AA)
+        cv2.putText(img, "k", (x0 + W // 2, H - 8), font, 0.45, black, 1, cv2.LINE_AA)
+        for i, s in enumerate(series):
+            pts = np.array([px(x, series[s][pattern.format(x)]) for x in xs], np.int32)
+            colour = PALETTE[i % len(PALETTE)]
+            cv2.polylines(img, [pts], False, colour, 2, cv2.LINE_AA)
+            for q in pts:
+                cv2.circle(img, (int(q[0]), int(q[1])), 3, colour, -1, cv2.LINE_AA)
+    for i, s in enumerate(series):
+        u = 20 + (i % 4) * (img.shape[1] // 4)
+        v = H + 18 + 24 * (i // 4)
+        colour = PALETTE[i % len(PALETTE)]
+        cv2.line(img, (u, v - 4), (u + 25, v - 4), colour, 3)
+        cv2.putText(img, s, (u + 32, v), font, 0.45, black, 1, cv2.LINE_AA)
+    return img

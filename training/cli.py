@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 
 __all__ = ["main"]
@@ -111,7 +112,7 @@ def _train(args: argparse.Namespace) -> int:
     out = args.out or f"runs/{args.model}"
     summary = train(args.data, args.model, cfg, out, device=args.device, resume=args.resume or False,
                     progress=not args.quiet)
-    if int(__import__("os").environ.get("RANK", "0")) == 0:
+    if int(os.environ.get("RANK", "0")) == 0:  # under torchrun, one summary
         print(json.dumps(summary))
     return 0
 

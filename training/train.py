@@ -124,6 +124,8 @@ TRAIN_PRESETS: dict[str, dict[str, Any]] = {
     # seconds on a CPU: the smoke tests and the README's first command
     "tiny": {"epochs": 2, "batch_size": 16, "max_train_batches": 20, "max_val_batches": 5, "warmup_steps": 5,
              "num_workers": 0, "model": {"hidden": 32, "backbone": {"widths": [8, 16, 32]}}},
+    # the README's first command: a few minutes per model on 2 CPU cores (the default preset)
+    "quick": {"epochs": 3, "patience": 0, "warmup_steps": 50},
     # the paper's setting: 0.1 m/px rasters into a ResNet-50 (slow on a CPU)
     "paper": {"raster": {"meters_per_pixel": 0.1}, "model": {"backbone": {"kind": "resnet50"}}},
 }
@@ -459,10 +461,12 @@ def train(data: str | os.PathLike, model_name: str, config: TrainConfig, out: st
                 with open(out / "metrics.jsonl", "a") as f:
                     f.write(json.dumps(rec) + "\n")
                 if progress:
+                    shown = [m for m in ("minADE_1", "minADE_5", "minFDE_1", "missrate_5_2")
+                             if m != config.select_metric]
                     tqdm.write(f"{model_name} epoch {epoch + 1}: loss {rec['train_loss']:.3f}, "
                                f"{config.select_metric} {score:.3f}{' (best)' if improved else ''}, "
-                               f"minADE_5 {val['minADE_5']:.2f}, minFDE_1 {val['minFDE_1']:.2f}, "
-                               f"{rec['train_samples_per_second']:.0f} samples/s")
+                               + ", ".join(f"{m} {val[m]:.2f}" for m in shown)
+                               + f", {rec['train_samples_per_second']:.0f} samples/s")
     finally:
         if writer is not None:
             writer.close()

@@ -96,6 +96,11 @@ def test_resume_refuses_wrong_model_or_config(data, tmp_path):
     assert s["epochs"] == 2
 
 
+def test_bf16_autocast_trains(data, tmp_path):
+    s = train(data, "covernet", _cfg(epochs=1, bf16=True), tmp_path / "bf16", progress=False)
+    assert np.isfinite(s["minADE_5"])
+
+
 def test_train_config_errors_name_the_key():
     with pytest.raises(ValueError, match="did you mean 'epochs'"):
         train_config("default", epoch=3)
@@ -170,7 +175,7 @@ def test_cli_train_and_evaluate(data, tmp_path, capsys):
     assert jam(["train", "--data", str(data), "--model", "covernet", "--out", str(run), "--quiet", *sets]) == 0
     assert jam(["evaluate", "--data", str(data), "--models", f"cv,{run}", "--out", str(tmp_path / "res"),
                 "--workers", "0", "--quiet"]) == 0
-    assert "cov" in capsys.readouterr().out
+    assert "covernet" in capsys.readouterr().out
     assert jam(["train", "--data", str(data), "--model", "mtp", "--out", str(tmp_path / "x"), "--set", "epoch=1"]) == 2
     assert "did you mean 'epochs'" in capsys.readouterr().err
 

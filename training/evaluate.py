@@ -79,7 +79,9 @@ def _resolve_models(spec: list[str], runs: Path, device: torch.device, dt: float
             if ck["data"]["future_steps"] != steps:
                 raise ValueError(f"--models {item!r}: trained for {ck['data']['future_steps']} future steps, "
                                  f"the data has {steps}")
-            name = ck["model_name"] if os.sep not in item and item == ck["model_name"] else path.name
+            name = ck["model_name"]  # a second run of the same model is told apart by its folder
+            if name in seen:
+                name = f"{name}:{path.name}"
             out.append(_Entry(name, _learned(model, device), ck["data"]["raster"]))
         if out[-1].name in seen:
             raise ValueError(f"--models: {out[-1].name!r} appears twice")

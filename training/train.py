@@ -393,7 +393,9 @@ def train(data: str | os.PathLike, model_name: str, config: TrainConfig, out: st
         from torch.utils.tensorboard import SummaryWriter
 
         writer = SummaryWriter(str(out / "tb"), purge_step=state["step"] if ck is not None else None)
-    amp = (torch.autocast(dev.type, dtype=torch.bfloat16) if config.bf16 else contextlib.nullcontext)
+    def amp():
+        return torch.autocast(dev.type, dtype=torch.bfloat16) if config.bf16 else contextlib.nullcontext()
+
     t_start = time.perf_counter()
     try:
         for epoch in range(state["epoch"], config.epochs):
@@ -410,7 +412,7 @@ def train(data: str | os.PathLike, model_name: str, config: TrainConfig, out: st
                 batch = _to(batch, dev, config.channels_last)
                 for g in opt.param_groups:
                     g["lr"] = config.lr * _lr_factor(config, state["step"], steps_per_epoch)
-                with amp() if config.bf16 else contextlib.nullcontext():
+                with amp():
                     o = ddp(batch)
                 o = {k: v.float() for k, v in o.items()}
                 terms = model.loss(o, batch)
@@ -486,7 +488,7 @@ def _validate(ddp, model, dl, dev, config: TrainConfig, dist: _Dist, progress: b
         if b >= n:
             break
         batch = _to(batch, dev, config.channels_last)
-        with amp() if config.bf16 else contextlib.nullcontext():
+        with amp():
             o = model(batch)  # no gradient sync needed: the unwrapped module
         o = {k: x.float() for k, x in o.items()}
         v.add(o, batch, float(model.loss(o, batch)["loss"]))

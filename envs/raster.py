@@ -1,9 +1,9 @@
 """Bird's-eye-view raster of a target agent's interaction space (channels-first uint8).
 
 The static layers of a layout are drawn once, in the world frame, into images at the raster's
-resolution covering ``layout.bounds``; every :meth:`Rasterizer.render` cuts the target's view out
-of them with one ``cv2.warpAffine`` per group of three layers and then draws the agents directly in
-the target frame.
+resolution covering ``layout.bounds``, packed into one 4-channel image (:func:`_pack_static`);
+every :meth:`Rasterizer.render` cuts the target's view out of it with one ``cv2.warpAffine``,
+decodes it into the channels and then draws the agents directly in the target frame.
 
 Raster frame (see :mod:`envs.geometry` for the target frame): row 0 is farthest ahead
 (``ahead_m``), column 0 is the target's left (``-side_m``). The centre of pixel (col ``c``, row
@@ -37,22 +37,23 @@ Static polygon layers (road, crosswalks, sidewalks, signals) are drawn at a reso
 and the distance to the road is accurate to ~0.1 m at 0.5 m/px.
 
 Performance (2-core development CPU, OpenCV 5.1; ``python bench/sim_throughput.py``, 30 agents in
-the scene, T = 5): ~0.05-0.07 ms at 0.5 m/px, of which the static part is ~0.04 ms, and ~0.9 ms at
-0.1 m/px.
+the scene, T = 5): ~0.06-0.07 ms at 0.5 m/px and ~0.8 ms at 0.1 m/px.
 
-* Static layers: two 3-channel interleaved warps de-interleaved with ``cv2.split`` straight into
-  ``out[c]`` beat six single-channel warps into ``out[c]`` (0.5 m/px: 0.026 vs 0.051 ms; 0.1 m/px:
-  0.40 vs 0.50 ms), and ``cv2.split`` beats a numpy transpose copy by ~2x. cv2 calls take their
-  arguments positionally: keyword parsing costs ~6 us a call.
-* Agents: all box corners come from a handful of vectorized numpy operations; a small compiled
-  scanline loop (:func:`_fill_boxes`, numba) fills them. Through cv2.fillPoly the boxes took ~80 us
-  at 0.5 m/px (a Python call per group of boxes, each polygon converted separately, and extra
-  passes because fillPoly's even-odd rule empties the overlap of two polygons of one call).
+* Static layers: one nearest warp of the packed 4-channel image and one compiled decoding pass
+  (:func:`_decode_static`) beat two 3-channel warps de-interleaved with ``cv2.split`` plus a
+  ``cv2.LUT`` (0.5 m/px: ~20 vs ~35 us; a 100x100 warp costs ~12 us whatever its channels). cv2
+  calls take their arguments positionally: keyword parsing costs ~6 us a call.
+* Agents: all box corners come from a handful of vectorized numpy operations; compiled loops
+  (numba) cull them (:func:`_cull`) and fill them (:func:`_place_boxes`, :func:`_fill_boxes`).
+  Through cv2.fillPoly the boxes took ~80 us at 0.5 m/px (a Python call per group of boxes, each
+  polygon converted separately, and extra passes because fillPoly's even-odd rule empties the
+  overlap of two polygons of one call).
   A sample that the next one repeats exactly (an agent standing still) is skipped, being drawn
   over anyway.
 * Threads: OpenCV's default (all cores) is left alone. It is neutral at 0.5 m/px and makes the
   0.1 m/px warps ~1.8x faster; ``cv2.setNumThreads`` is process-global, so the rasterizer never
-  changes it.
+  changes it (and calling it in a forked DataLoader worker deadlocks; a 100x100 warp runs on one
+  thread anyway).
 """
 
 from __future__ import annotations
@@ -181,14 +182,109 @@ def _fill_boxes(planes, corners, values, chan):  # pragma: no cover  (compiled)
                 planes[c_, ri, ci] = v
 
 
-def _relative_luts() -> np.ndarray:
-    """[254, 256] uint8: row ``k`` maps a world code to ``1 + ((c - 1 - k) mod 254)``, 0 (and 255) to 0."""
-    c = np.arange(256)
-    k = np.arange(_NCODES)[:, None]
-    lut = 1 + np.mod(c[None, :] - 1 - k, _NCODES)
-    lut[:, 0] = 0
-    lut[:, 255] = 0
-    return np.ascontiguousarray(lut.astype(np.uint8))
+@numba.njit(cache=True, nogil=True)
+def _cull(z, w, hh, valid, reach, centre, half_hw):  # pragma: no cover  (compiled)
+    """Flat indices ``t * N + n`` of the (sample, agent) boxes to draw, t-major (oldest sample first,
+    so newer boxes are drawn over): valid; able to reach a pixel centre (the box lies inside its
+    circumcircle: offset ``z - centre`` within ``reach`` per axis, plus ``half_hw`` for rows); and
+    not exactly repeated by the next sample (an agent standing still; drawn over anyway).
+    Comparisons only, so the same boxes as the numpy expressions this replaced (~10 us of calls).
+    """
+    T, N = z.shape
+    sel = np.empty(T * N, np.int64)
+    k = 0
+    for t in range(T):
+        for n in range(N):
+            if not valid[t, n]:
+                continue
+            d = z[t, n] - centre
+            if not (abs(d.real) <= reach[n] and abs(d.imag) <= reach[n] + half_hw):
+                continue
+            if t + 1 < T and valid[t + 1, n] and w[t, n] == w[t + 1, n] and hh[t, n] == hh[t + 1, n]:
+                continue
+            sel[k] = t * N + n
+            k += 1
+    return sel[:k]
+
+
+@numba.njit(cache=True, nogil=True)
+def _place_boxes(planes, off, z, sel, fade, chan):  # pragma: no cover  (compiled)
+    """Fill the boxes ``sel`` (from :func:`_cull`): corner offsets ``off`` [K, 4] (rotated, fixed
+    point, complex col + i row) about the positions ``z`` [T, N], values ``fade[t]``, planes
+    ``chan[n]``. Additions and a power-of-two scaling only, so exactly the numpy results."""
+    N = z.shape[1]
+    K = sel.size
+    corners = np.empty((K, 4, 2))
+    values = np.empty(K, np.uint8)
+    chans = np.empty(K, np.int64)
+    inv = 1.0 / _ONE
+    for j in range(K):
+        t, n = sel[j] // N, sel[j] % N
+        p = z[t, n]
+        for e in range(4):
+            c = off[j, e] + p
+            corners[j, e, 0] = c.real * inv  # raster (col, row), pixel centres at integers
+            corners[j, e, 1] = c.imag * inv
+        values[j] = fade[t]
+        chans[j] = chan[n]
+    _fill_boxes(planes, corners, values, chans)
+
+
+# The packed static image: 4 uint8 channels per world pixel (see _pack_static)
+_LANE, _FLAGS, _VSIG, _PSIG = range(4)
+_F_DRIVABLE, _F_CROSSWALK, _F_SIDEWALK = 1, 2, 4  # bits of the flags channel
+
+
+def _pack_static(lanes, drivable, crosswalk, sidewalk) -> np.ndarray:
+    """The static layers (uint8 world images, 0 = off) packed into one 4-channel uint8 image: the
+    lane code; a flag byte with the drivable, crosswalk and sidewalk bits; the vehicle and the
+    pedestrian signal values (0 until :meth:`Rasterizer.set_signals`).
+
+    Why: a raster then cuts its static part out with one nearest warp instead of two 3-channel
+    ones (a warp of 100x100 pixels costs ~12 us whatever its channels). Nearest sampling copies
+    source pixels, so decoding them afterwards (:func:`_decode_static`) gives exactly the separate
+    layers' warps; outside the image the warp's constant 0 decodes to 0 in every channel, as
+    before. Why 4 channels of uint8: OpenCV's 8UC1/8UC3/8UC4 nearest warps pick the same source
+    pixels as the old 8UC3 ones, but its 16-bit and 2-channel warps round some pixel centres that
+    lie exactly half-way the other way (measured, OpenCV 5.1); and a pixel's 4 bytes are read as
+    one uint32.
+    """
+    flags = np.where(drivable > 0, _F_DRIVABLE, 0) | np.where(crosswalk > 0, _F_CROSSWALK, 0) \
+        | np.where(sidewalk > 0, _F_SIDEWALK, 0)
+    zeros = np.zeros_like(lanes)
+    return cv2.merge([lanes, flags.astype(np.uint8), zeros, zeros])
+
+
+@numba.njit(cache=True, nogil=True)
+def _decode_static(src, shift, out):  # pragma: no cover  (compiled)
+    """Warped packed static pixels ``src`` [H, W, 4] uint8 -> ``out[0:6]``, and ``out[6:9]`` cleared.
+
+    The lane code ``c`` is made relative to the target, whose heading code offset is ``shift``
+    (:func:`_heading_shift`): ``1 + (c - 1 - shift) mod 254``, and 0 (no lane; 255 never occurs)
+    stays 0: arithmetic rather than a table lookup, so that the loop vectorizes (a byte gather
+    does not). ~8 us at 100x100, where the cv2.split and cv2.LUT calls it replaces took ~17 us.
+    """
+    n = src.shape[0] * src.shape[1]
+    s = src.reshape(n * 4).view(np.uint32)  # one pixel per uint32, channel c in byte c (little-endian)
+    o = out.reshape(out.shape[0], n)
+    lane, drivable, crosswalk, sidewalk, vsig, psig = o[CH_LANE], o[CH_DRIVABLE], o[CH_CROSSWALK], \
+        o[CH_SIDEWALK], o[CH_VSIG], o[CH_PSIG]
+    k = np.int32(shift)
+    for i in range(n):
+        c = np.int32(s[i] & np.uint32(255))
+        d = c - np.int32(1) - k
+        d += np.int32(254) & (d >> np.int32(31))  # mod 254 (d >= -254)
+        lane[i] = np.uint8((d + np.int32(1)) & -np.int32((c != 0) & (c != 255)))
+    for i in range(n):
+        w = s[i]
+        drivable[i] = np.uint8(0) - np.uint8((w >> np.uint32(8)) & np.uint32(1))  # bit -> 0 / 255
+        crosswalk[i] = np.uint8(0) - np.uint8((w >> np.uint32(9)) & np.uint32(1))
+        sidewalk[i] = np.uint8(0) - np.uint8((w >> np.uint32(10)) & np.uint32(1))
+    for i in range(n):
+        w = s[i]
+        vsig[i] = np.uint8((w >> np.uint32(16)) & np.uint32(255))
+        psig[i] = np.uint8(w >> np.uint32(24))
+    o[CH_TARGET:] = 0
 
 
 class Rasterizer:
@@ -250,23 +346,19 @@ class Rasterizer:
         self._roi_origin = (int(lo[0]), int(lo[1]))
         roi_shape = (int(hi[1] - lo[1]), int(hi[0] - lo[0]))
         self._roi_shape = roi_shape
-        self._vstate = np.zeros(self.num_arms, np.int64)
-        self._pstate = np.zeros(self.num_arms, np.int64)
+        self._vkey = self._pkey = bytes(self.num_arms)  # the signal states shown (uint8 bytes), all 0
         self.vehicle_signal_redraws = 0
         self._signal_cache: dict[tuple, np.ndarray] = {}
         self.pedestrian_signal_redraws = 0
 
-        # warp sources: two interleaved 3-channel groups
-        zeros = np.zeros(shape, np.uint8)
-        self._group0 = cv2.merge([drivable, lanes, crosswalk])
-        self._group1 = cv2.merge([sidewalk, zeros, zeros])
+        # the warp source: every static layer packed into one uint16 image (see _pack_static)
+        self._static = _pack_static(lanes, drivable, crosswalk, sidewalk)
+        self._crosswalk_roi = crosswalk[self._roi] > 0
         self._drivable01 = (drivable > 0).astype(np.uint8)
 
         H, W = self.height, self.width
         self._dsize = (W, H)
-        self._buf0 = np.empty((H, W, 3), np.uint8)
-        self._buf1 = np.empty((H, W, 3), np.uint8)
-        self._luts = _relative_luts()
+        self._buf = np.empty((H, W, 4), np.uint8)
         # pixel-map constants: world -> fixed-point raster pixel
         self._col0 = config.side_m / mpp - 0.5
         self._row0 = config.ahead_m / mpp - 0.5
@@ -366,29 +458,35 @@ class Rasterizer:
         """Set the signal layers from per-arm states (see :data:`VEHICLE_SIGNAL_VALUES`,
         :data:`PEDESTRIAN_SIGNAL_VALUES`). A layer is redrawn only when its state changed since the
         last call (initially all 0, both layers blank)."""
-        v = self._check_state(vehicle_state, "vehicle_state")
-        p = self._check_state(pedestrian_state, "pedestrian_state")
-        if not np.array_equal(v, self._vstate):
-            key = ("v", v.tobytes())
-            layer = self._signal_cache.get(key)
+        self.set_signals_trusted(self._check_state(vehicle_state, "vehicle_state"),
+                                 self._check_state(pedestrian_state, "pedestrian_state"))
+
+    def set_signals_trusted(self, vehicle_state: np.ndarray, pedestrian_state: np.ndarray) -> None:
+        """:meth:`set_signals` without the argument checks, for states known good: uint8 arrays of
+        shape ``(num_arms,)`` holding 0..3, such as a dataset's stored signal states. (Another
+        integer dtype still gives the right layers, only under separate cache entries.)"""
+        vk, pk = vehicle_state.tobytes(), pedestrian_state.tobytes()
+        if vk != self._vkey:
+            layer = self._signal_cache.get(("v", vk))
             if layer is None:  # drawn once per state (a dataset loader jumps between states)
+                v = vehicle_state
                 items = [([poly], VEHICLE_SIGNAL_VALUES[v[a]]) for a, poly in enumerate(self._stop_polys) if v[a]]
-                layer = self._cache_signal(key, self._fill(self._roi_shape, items, self._roi_origin))
+                layer = self._cache_signal(("v", vk), self._fill(self._roi_shape, items, self._roi_origin))
                 self.vehicle_signal_redraws += 1
-            self._group1[self._roi + (1,)] = layer
-            self._vstate = v
-        if not np.array_equal(p, self._pstate):
-            key = ("p", p.tobytes())
-            layer = self._signal_cache.get(key)
+            self._static[self._roi + (_VSIG,)] = layer
+            self._vkey = vk
+        if pk != self._pkey:
+            layer = self._signal_cache.get(("p", pk))
             if layer is None:
+                p = pedestrian_state
                 items = [([poly], PEDESTRIAN_SIGNAL_VALUES[p[arm]])
                          for arm, poly in zip(self._cross_arm, self._cross_polys, strict=True) if p[arm]]
                 layer = self._fill(self._roi_shape, items, self._roi_origin)
-                layer[self._group0[self._roi + (2,)] == 0] = 0  # exactly on the crosswalk layer
-                layer = self._cache_signal(key, layer)
+                layer[~self._crosswalk_roi] = 0  # exactly on the crosswalk layer
+                layer = self._cache_signal(("p", pk), layer)
                 self.pedestrian_signal_redraws += 1
-            self._group1[self._roi + (2,)] = layer
-            self._pstate = p
+            self._static[self._roi + (_PSIG,)] = layer
+            self._pkey = pk
 
     def _cache_signal(self, key, layer: np.ndarray) -> np.ndarray:
         if len(self._signal_cache) >= 64:  # a few dozen states per junction; bound it anyway
@@ -402,10 +500,9 @@ class Rasterizer:
             raise ValueError(f"{name} must have shape ({self.num_arms},) (one state per arm), got {s.shape}")
         if s.dtype.kind not in "iub":
             raise ValueError(f"{name} must hold integer states 0..3, got dtype {s.dtype}")
-        s = s.astype(np.int64)
         if s.size and (s.min() < 0 or s.max() > 3):
             raise ValueError(f"{name} states must be in 0..3, got {s.tolist()}")
-        return s
+        return s.astype(np.uint8)  # the dtype of set_signals_trusted's cache keys
 
     # ------------------------------------------------------------------------------------------
     # frames
@@ -475,6 +572,17 @@ class Rasterizer:
 
     # ------------------------------------------------------------------------------------------
     # maps
+    def world_layer(self, channel: int) -> np.ndarray:
+        """A static channel (``0 <= channel < CH_TARGET``) as a world image [world_height,
+        world_width] uint8, with the signals last set; the lane channel holds world heading codes
+        (:func:`heading_code`). Decoded from the packed warp source, for inspection."""
+        if not 0 <= channel < CH_TARGET:
+            raise ValueError(f"channel must be a static channel in [0, {CH_TARGET}), got {channel!r}")
+        c = (_FLAGS, _LANE, _FLAGS, _FLAGS, _VSIG, _PSIG)[channel]
+        bit = {CH_DRIVABLE: _F_DRIVABLE, CH_CROSSWALK: _F_CROSSWALK, CH_SIDEWALK: _F_SIDEWALK}.get(channel)
+        layer = self._static[..., c]
+        return layer.copy() if bit is None else np.where(layer & bit, 255, 0).astype(np.uint8)
+
     def drivable_mask(self, origin, heading, out=None) -> np.ndarray:
         """uint8 [H, W]: 1 where drivable, 0 elsewhere (and outside the layout bounds)."""
         M = self._warp_matrix(*self._frame(origin, heading))
@@ -563,17 +671,12 @@ class Rasterizer:
 
     def _render(self, ox, oy, h, xy, hh, valid, ln, wd, ch, target, out) -> np.ndarray:
         T = xy.shape[0]
-        # static layers: two 3-channel warps, de-interleaved straight into out[c] (positional
-        # arguments: cv2's keyword parsing costs ~6 us a call)
-        M = self._warp_matrix(ox, oy, h)
-        cv2.warpAffine(self._group0, M, self._dsize, self._buf0, _WARP_NEAREST)
-        cv2.split(self._buf0, [out[0], out[1], out[2]])
-        cv2.warpAffine(self._group1, M, self._dsize, self._buf1, _WARP_NEAREST)
-        cv2.split(self._buf1, [out[3], out[4], out[5]])
-        lane = out[CH_LANE]
-        cv2.LUT(lane, self._luts[_heading_shift(h)], lane)
+        # static layers: one nearest warp of the packed image, decoded into out[0:6] by one compiled
+        # pass that also clears the agent planes (positional arguments: cv2's keyword parsing costs
+        # ~6 us a call)
+        cv2.warpAffine(self._static, self._warp_matrix(ox, oy, h), self._dsize, self._buf, _WARP_NEAREST)
+        _decode_static(self._buf, _heading_shift(h), out)
 
-        out[CH_TARGET:].fill(0)
         if not self.config.fade_history and T > 1:
             xy, hh, valid, T = xy[-1:], hh[-1:], valid[-1:], 1
         ch[int(target)] = 0
@@ -581,10 +684,12 @@ class Rasterizer:
         return out
 
     def _draw_agents(self, out, ox, oy, h, xy, hh, valid, ln, wd, ch, T) -> None:
-        """Oriented boxes of every visible (sample, agent): one ``cv2.fillPoly`` per (channel, sample).
+        """Oriented boxes of every visible (sample, agent), filled by compiled loops.
 
         Positions and box offsets are complex numbers in fixed-point raster pixels (col + i row), so
-        the whole geometry takes a handful of numpy operations (each costs about a microsecond).
+        the arithmetic takes a handful of numpy operations (each costs about a microsecond); the
+        culling and the filling, which only compare and add, are compiled (:func:`_cull`,
+        :func:`_place_boxes`).
         """
         N = xy.shape[1]
         c, s = math.cos(h), math.sin(h)
@@ -596,27 +701,16 @@ class Rasterizer:
         z *= k
         z += complex(self._col0 * _ONE, self._row0 * _ONE) - complex(ox, -oy) * k
         q, reach = self._boxes(ln, wd)
-        # culling: a box (inside its circumcircle) that can reach a pixel centre
-        d = z - self._centre_fix
-        vis = np.abs(d.real) <= reach
-        vis &= np.abs(d.imag) <= reach + self._half_hw
-        vis &= valid
-        if T > 1:  # a sample exactly repeated by the next one (an agent standing still) is drawn over: skip it
-            rep = w[:-1] == w[1:]
-            rep &= hh[:-1] == hh[1:]
-            rep &= valid[1:]
-            vis[:-1] &= ~rep
-        sel = vis.ravel().nonzero()[0]  # t-major: oldest sample first, so newer boxes are drawn over
+        sel = _cull(z, w, hh, valid, reach, self._centre_fix, self._half_hw)
         if sel.size == 0:
             return
+        # the multiplications stay in numpy: its SIMD complex multiply rounds differently from a
+        # compiled loop's (it fuses multiply-adds; measured), and the rasters must not change
         rot = np.exp(1j * (h - hh.ravel()[sel]))  # corner offsets are rotated by heading - h
         off = q[sel % N]
         off *= rot[:, None]
-        off += z.ravel()[sel][:, None]
-        corners = off.view(np.float64).reshape(-1, 4, 2)
-        corners *= 1.0 / _ONE  # raster (col, row), pixel centres at integers
         fade = self._fade_u8[T] if T < len(self._fade_u8) else np.array(_fade_values(T), np.uint8)
-        _fill_boxes(out[CH_TARGET:CH_PEDESTRIANS + 1], corners, fade[sel // N], ch[sel % N])
+        _place_boxes(out[CH_TARGET:CH_PEDESTRIANS + 1], off, z, sel, fade, ch)
 
     def _boxes(self, ln: np.ndarray, wd: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Per agent: the unrotated corner offsets (:meth:`_box_q`) and the culling reach (half the

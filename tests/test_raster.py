@@ -17,6 +17,8 @@ from envs.raster import (
     PEDESTRIAN_SIGNAL_VALUES,
     VEHICLE_SIGNAL_VALUES,
     Rasterizer,
+    _decode_static,
+    _heading_shift,
     decode_lane_direction,
     heading_code,
 )
@@ -118,7 +120,7 @@ def test_warp_matches_world_image_lookup(rasters, mpp):
     v = np.rint((r.layout.bounds[3] - world[..., 1]) / mpp - 0.5).astype(int)
     inside = (u >= 0) & (u < r.world_width) & (v >= 0) & (v < r.world_height)
     expect = np.zeros_like(out[C["drivable"]])
-    expect[inside] = r._group0[v[inside], u[inside], 0]
+    expect[inside] = r.world_layer(C["drivable"])[v[inside], u[inside]]
     assert (out[C["drivable"]] != expect).mean() < 2e-3
     assert out[C["drivable"]].any()
 
@@ -179,7 +181,7 @@ def test_junction_centre_drivable_and_distance(rasters, layout4, layout3, arms):
 
 def test_static_layers_consistent(rasters):
     r = rasters[(4, 0.5)]
-    drivable, crosswalk, sidewalk = r._group0[..., 0], r._group0[..., 2], r._group1[..., 0]
+    drivable, crosswalk, sidewalk = (r.world_layer(C[k]) for k in ("drivable", "crosswalk", "sidewalk"))
     assert not np.any((drivable > 0) & (sidewalk > 0))
     assert np.all(drivable[crosswalk > 0] > 0)  # crosswalks lie on the road
     assert np.all(r._dist[drivable > 0] == 0) and np.all(r._dist[drivable == 0] > 0)
@@ -210,17 +212,42 @@ def test_lane_direction_relative_heading(rasters, layout4):
         assert np.isnan(decode_lane_direction(np.array([0]))[0])
 
 
-def test_lane_code_lut_matches_relative_heading(rasters):
-    r = rasters[(4, 0.5)]
+def _decode_lane(codes, shift: int) -> np.ndarray:
+    """The relative lane codes that render's static decoding makes of world codes [n]."""
+    src = np.zeros((1, len(codes), 4), np.uint8)
+    src[0, :, 0] = codes
+    out = np.zeros((len(CHANNELS), 1, len(codes)), np.uint8)
+    _decode_static(src, shift, out)
+    return out[C["lane_direction"], 0]
+
+
+def test_static_decoding_matches_tables():
+    """The packed world image decodes exactly: lane codes as the table ``1 + (c - 1 - k) mod 254``
+    (0 -> 0), flag bits to 0/255, signal bytes as they are, agent planes cleared."""
+    codes = np.arange(256)
+    table = 1 + np.mod(codes - 1 - np.arange(254)[:, None], 254)
+    table[:, 0] = table[:, 255] = 0
+    for k in range(254):
+        np.testing.assert_array_equal(_decode_lane(codes, k), table[k])
+    rng = np.random.default_rng(0)
+    src = rng.integers(0, 256, (7, 9, 4), dtype=np.uint8)
+    src[..., 1] &= 7
+    out = np.full((len(CHANNELS), 7, 9), 99, np.uint8)
+    _decode_static(src, 5, out)
+    for name, bit in (("drivable", 1), ("crosswalk", 2), ("sidewalk", 4)):
+        np.testing.assert_array_equal(out[C[name]], np.where(src[..., 1] & bit, 255, 0))
+    np.testing.assert_array_equal(out[C["vehicle_signal"]], src[..., 2])
+    np.testing.assert_array_equal(out[C["pedestrian_signal"]], src[..., 3])
+    assert not out[C["target"]:].any()
+
+
+def test_lane_code_lut_matches_relative_heading():
     rng = np.random.default_rng(3)
     lane_h = rng.uniform(-10, 10, 500)
     for target_h in (0.0, 0.7, -2.5, 3.1, 9.0):
         warped = heading_code(lane_h)
         assert warped.min() >= 1 and warped.max() <= 254
-        img = np.ascontiguousarray(warped[None, :])
-        from envs.raster import _heading_shift  # the same offset render uses
-
-        rel = cv2.LUT(img, r._luts[_heading_shift(target_h)])[0]
+        rel = _decode_lane(warped, _heading_shift(target_h))  # the offset render uses
         err = wrap_angle(decode_lane_direction(rel) - (lane_h - target_h))
         assert np.abs(err).max() <= STEP * 1.01
 
@@ -230,7 +257,8 @@ def test_lane_code_lut_matches_relative_heading(rasters):
 def test_signals_redraw_only_on_change(layout4):
     r = Rasterizer(layout4, RasterConfig())
     assert r.vehicle_signal_redraws == 0 and r.pedestrian_signal_redraws == 0
-    assert not r._group1[..., 1:].any()  # both signal layers blank before the first call
+    # both signal layers blank before the first call
+    assert not any(r.world_layer(C[k]).any() for k in ("vehicle_signal", "pedestrian_signal"))
     a = layout4.arms[2]
     origin, heading = inbound_pose(layout4, 2, r_from_mouth=15.0)
     p0, p1 = layout4.stop_line(a)
@@ -269,6 +297,24 @@ def test_signals_redraw_only_on_change(layout4):
         r.set_signals(np.zeros(3, int), np.zeros(4, int))
     with pytest.raises(ValueError, match="pedestrian_state"):
         r.set_signals(np.zeros(4, int), np.array([0, 0, 4, 0]))
+
+
+def test_trusted_signals_match_checked_ones(layout4):
+    """set_signals_trusted (uint8 states, as a dataset stores them) shows the same layers as
+    set_signals and shares its per-state cache."""
+    r = Rasterizer(layout4, RasterConfig())
+    origin, heading = inbound_pose(layout4, 2, r_from_mouth=15.0)
+    scene = agents(origin[None], heading, [0])
+    states = [(np.array([1, 3, 1, 2]), np.array([1, 1, 3, 2])), (np.array([2, 0, 3, 1]), np.array([3, 2, 0, 1]))]
+    expect = []
+    for v, p in states:
+        r.set_signals(v, p)
+        expect.append(r.render(origin, heading, *scene, target=0))
+    redraws = (r.vehicle_signal_redraws, r.pedestrian_signal_redraws)
+    for (v, p), want in zip(states * 2, expect * 2, strict=True):
+        r.set_signals_trusted(v.astype(np.uint8), p.astype(np.uint8))
+        np.testing.assert_array_equal(r.render(origin, heading, *scene, target=0), want)
+    assert (r.vehicle_signal_redraws, r.pedestrian_signal_redraws) == redraws  # drawn once per state
 
 
 # --------------------------------------------------------------------------------------------

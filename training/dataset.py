@@ -109,6 +109,10 @@ class PredictionDataset(torch.utils.data.Dataset):
         self.tracks = {k: np.concatenate(v) for k, v in tracks.items()}
         for k in ("heading", "length", "width"):  # the rasterizer's dtypes, converted once
             self.tracks[k] = self.tracks[k].astype(np.float64)
+        for k in ("vsig", "psig"):  # checked once here for Rasterizer.set_signals_trusted: uint8 states 0..3
+            t = self.tracks[k]
+            if t.dtype != np.uint8 or (t.size and t.max() > 3):
+                raise ManifestError(f"{self.root}: split {split!r} holds invalid signal states in {k!r}")
         self.sample_index = self.inst["k"] + self.inst["_sample_base"]
         self.episode_index = self.inst["episode"] + self.inst["_ep_base"]
         self.T = self.inst["hist"].shape[1]
@@ -248,7 +252,7 @@ class PredictionDataset(torch.utils.data.Dataset):
         ids = tr["id"][sl]
         valid = (ids == ids[-1][None, :]) & (ids[-1] >= 0)[None, :]
         narm = len(self.layouts[ep].arm_angles_deg)
-        r.set_signals(tr["vsig"][k, :narm], tr["psig"][k, :narm])
+        r.set_signals_trusted(tr["vsig"][k, :narm], tr["psig"][k, :narm])  # checked in _load
         origin = self.inst["origin"][i]
         heading = float(self.inst["heading"][i])
         ras = np.empty((9, r.height, r.width), np.uint8) if out is None else out

@@ -269,9 +269,13 @@ def _batch_buffer(fields: dict[str, tuple[tuple[int, ...], torch.dtype]], shared
         total = -(-total // 64) * 64
         offsets[k] = total
         total += int(np.prod(shape)) * dtype.itemsize
-    buf = torch.empty(max(total, 1), dtype=torch.uint8)
+    total = max(total, 1)
     if shared:
-        buf.share_memory_()
+        # allocated in shared memory from the start, as torch's default_collate does in workers:
+        # share_memory_() on a fresh tensor would allocate twice and copy (~6x slower for 4 MB)
+        buf = torch.empty(0, dtype=torch.uint8).set_(torch.UntypedStorage._new_shared(total))
+    else:
+        buf = torch.empty(total, dtype=torch.uint8)
     return {k: buf[offsets[k]:offsets[k] + int(np.prod(shape)) * dtype.itemsize].view(dtype).view(shape)
             for k, (shape, dtype) in fields.items()}
 

@@ -61,6 +61,10 @@ class BackboneConfig(ConfigBase):
             _fail(cn, "resnet_stages", f"must be 1..4, got {self.resnet_stages!r}")
         if self.kind == "light" and self.resnet_stages != 4:
             _fail(cn, "resnet_stages", "applies to kind 'resnet50' only")
+        if self.kind == "resnet50":
+            for name, default in (("widths", (32, 64, 128)), ("blocks_per_stage", 1)):
+                if getattr(self, name) != default:
+                    _fail(cn, name, "applies to kind 'light' only (ResNet-50's widths and depths are fixed)")
 
 
 class _Basic(nn.Module):

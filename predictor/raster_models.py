@@ -258,10 +258,13 @@ def kmeans_trajectories(futures: np.ndarray, k: int, iterations: int, rng: np.ra
         new = np.zeros_like(centres)
         np.add.at(new, lab, X)
         cnt = np.bincount(lab, minlength=k)
-        for j in np.nonzero(cnt == 0)[0]:  # re-seed empty clusters
-            far = dist[np.arange(len(X)), lab].argmax()
+        near = dist[np.arange(len(X)), lab]
+        for j in np.nonzero(cnt == 0)[0]:  # re-seed an empty cluster with the worst-fitted point
+            far = np.where(cnt[lab] > 1, near, -np.inf).argmax()  # never empty its own cluster
+            new[lab[far]] -= X[far]
+            cnt[lab[far]] -= 1
             new[j], cnt[j] = X[far], 1
-            lab[far] = j
+            lab[far], near[far] = j, -np.inf
         new /= cnt[:, None]
         if np.allclose(new, centres):
             break

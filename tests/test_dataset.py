@@ -193,3 +193,16 @@ def test_cli_generate_and_stats(tiny, tmp_path, capsys):
     assert main(["generate", "--preset", "nuscenes", "--out", str(root), "--quiet"]) == 2
     assert "holds another dataset" in capsys.readouterr().err
     assert main(["generate", "--preset", "galaxy", "--out", str(tmp_path / "x"), "--quiet"]) == 2
+
+
+def test_flips_are_drawn_per_epoch(tiny):
+    _, root, _ = tiny
+    ds = PredictionDataset(root, "train", augment_flip=True, seed=1, with_raster=False)
+    idx = list(range(len(ds)))
+    x0 = ds.__getitems__(idx)["future"][:, -1, 0]
+    ds.set_epoch(1)
+    x1 = ds.__getitems__(idx)["future"][:, -1, 0]
+    moving = x0.abs() > 0.1
+    assert (x0[moving] != x1[moving]).any() and (x0[moving] == x1[moving]).any()
+    ds.set_epoch(0)
+    assert ds.__getitems__(idx)["future"][:, -1, 0].equal(x0)

@@ -91,9 +91,35 @@ def test_resume_refuses_wrong_model_or_config(data, tmp_path):
     (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
     with pytest.raises(CheckpointError, match="junk.pt"):
         load_checkpoint(tmp_path / "junk.pt")
-    # extending the epoch budget is allowed
+    # another dataset (here: a copy elsewhere) is refused: best/early-stopping state would be meaningless
+    import shutil
+
+    shutil.copytree(data, tmp_path / "copy")
+    with pytest.raises(CheckpointError, match="root"):
+        train(tmp_path / "copy", "mtp", _cfg(epochs=2), tmp_path / "r", resume=True, progress=False)
+    # extending the epoch budget is allowed; the schedule keeps the horizon the run started with
     s = train(data, "mtp", _cfg(epochs=2), tmp_path / "r", resume=True, progress=False)
     assert s["epochs"] == 2
+    ck = load_checkpoint(tmp_path / "r" / "last.pt")
+    assert ck["state"]["schedule_epochs"] == 1
+    lines = (tmp_path / "r" / "metrics.jsonl").read_text().splitlines()
+    assert [json.loads(x)["epoch"] for x in lines] == [1, 2]
+
+
+def test_schedule_warms_up_then_decays_and_holds_past_its_horizon():
+    from training.train import _lr_factor
+
+    cfg = _cfg(warmup_steps=10)
+    f = [_lr_factor(cfg, s, 100, 2) for s in range(0, 400, 5)]
+    assert f[0] == pytest.approx(0.1) and max(f) <= 1.0
+    assert f[-1] == pytest.approx(0.01) and f[40] == pytest.approx(0.01)  # step 200 = the 2-epoch horizon
+    assert all(a >= b for a, b in zip(f[2:], f[3:], strict=False))
+
+
+def test_data_decides_the_horizon_but_a_conflicting_setting_is_an_error(data, tmp_path):
+    with pytest.raises(ValueError, match="model.future_steps is 6"):
+        train(data, "mtp", _cfg(epochs=1, model={**TINY["model"], "future_steps": 6}), tmp_path / "f",
+              progress=False)
 
 
 def test_bf16_autocast_trains(data, tmp_path):
@@ -112,6 +138,10 @@ def test_train_config_errors_name_the_key():
         build_model("mtp", {"hiden": 3})
     with pytest.raises(ValueError, match="unknown model 'mpt'.*did you mean 'mtp'"):
         build_model("mpt")
+    with pytest.raises(ValueError, match="step_epochs: applies to schedule 'step'"):
+        train_config("default", step_epochs=3)
+    with pytest.raises(ValueError, match="widths: applies to kind 'light'"):
+        build_model("mtp", {"backbone": {"kind": "resnet50", "widths": [8]}})
 
 
 def test_models_share_the_prediction_interface():

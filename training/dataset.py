@@ -32,8 +32,8 @@ class PredictionDataset(torch.utils.data.Dataset):
     Arguments: ``root`` (a folder written by :func:`training.datagen.generate`), ``split``,
     ``raster`` (a :class:`RasterConfig` or dict; default: the dataset's), ``grid`` (M, N),
     ``verify`` (check every shard's hash on opening), ``with_raster``, and augmentation off by
-    default: ``augment_flip`` (mirror left/right with probability 0.5, seeded by ``seed`` and the
-    index, so an epoch is reproducible).
+    default: ``augment_flip`` (mirror left/right with probability 0.5, seeded by ``seed``, the epoch
+    (:meth:`set_epoch`) and the index, so an epoch is reproducible).
     """
 
     def __init__(self, root: str | os.PathLike, split: str, *, raster: RasterConfig | dict | None = None,
@@ -58,6 +58,7 @@ class PredictionDataset(torch.utils.data.Dataset):
         self.with_raster = with_raster
         self.augment_flip = augment_flip
         self.seed = seed
+        self.epoch = 0
         self._load(man["splits"][split], split, verify)
         self._rasterizers: dict[int, Rasterizer] = {}
         self._by_layout: dict[LayoutConfig, Rasterizer] = {}
@@ -133,6 +134,12 @@ class PredictionDataset(torch.utils.data.Dataset):
             narm = len(self.layouts[ep].arm_angles_deg)
             self._rasterizer(ep).set_signals(tr["vsig"][k, :narm], tr["psig"][k, :narm])
 
+    def set_epoch(self, epoch: int) -> None:
+        """Augmentation draws depend on (seed, epoch, index): each epoch mirrors a different half,
+        reproducibly. DataLoader workers see a new epoch only if forked after this call (no
+        ``persistent_workers``)."""
+        self.epoch = int(epoch)
+
     def __len__(self) -> int:
         return len(self.sample_index)
 
@@ -166,7 +173,7 @@ class PredictionDataset(torch.utils.data.Dataset):
         cls = I["nb_cls"][i]
         flip = False
         if self.augment_flip:
-            flip = bool(np.random.default_rng((self.seed, i)).random() < 0.5)
+            flip = bool(np.random.default_rng((self.seed, self.epoch, i)).random() < 0.5)
             if flip:  # mirror x (and the yaw rates) in the target frame
                 for arr in (hist, nb):
                     arr[..., 0] *= -1
@@ -222,7 +229,7 @@ class PredictionDataset(torch.utils.data.Dataset):
         a["agent_class"][...] = I["cls"][idx]
         flip = np.zeros(B, bool)
         if self.augment_flip:
-            flip = np.array([np.random.default_rng((self.seed, int(i))).random() < 0.5 for i in idx], bool)
+            flip = np.array([np.random.default_rng((self.seed, self.epoch, int(i))).random() < 0.5 for i in idx], bool)
             sign = np.where(flip, -1.0, 1.0).astype(np.float32)
             for arr in (hist, nb):
                 arr[..., 0] *= sign.reshape(-1, *([1] * (arr.ndim - 2)))

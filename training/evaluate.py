@@ -5,7 +5,9 @@ bare name (``mtp``, ``multipath``, ...) resolved as ``<runs>/<name>``. Every mod
 the same interface (``traj [B, K, F, 2]``, ``probs [B, K]``) and is scored with
 :mod:`predictor.metrics` for k = 1..15. The off-road rate uses each instance's drivable mask over a
 window wide enough for a 6 s prediction (``OFFROAD_WINDOW``: 100 m ahead, 40 m behind, 70 m to each
-side at 0.5 m/px), cut from the layout like the rasters; points beyond it count as off-road.
+side at 0.5 m/px), cut from the layout like the rasters; points beyond it count as off-road. Each
+path is checked at 5 points per 0.5 s segment (linear between the samples) so a cut corner counts,
+as in the devkit.
 
 Writes ``table1.md`` (the table, per-split counts, the maneuver mix and a per-maneuver breakdown),
 ``table1.json`` (model -> metric -> value), ``curves.json`` (every metric for k = 1..15) and
@@ -41,8 +43,12 @@ TABLE1_METRICS = ("minADE_1", "minADE_5", "minADE_10", "minADE_15", "minFDE_1", 
 _HEADERS = ("MinADE_1", "MinADE_5", "MinADE_10", "MinADE_15", "MinFDE_1", "MinFDE_5", "MinFDE_10", "MinFDE_15",
             "MissRate_5,2", "MissRate_10,2", "Off-road rate")
 OFFROAD_WINDOW = RasterConfig(meters_per_pixel=0.5, ahead_m=100.0, behind_m=40.0, side_m=70.0)
-#: k of the off-road rate in Table I (the paper does not say; all modes up to 15, like its largest k)
+#: k of the off-road rate in Table I. The devkit counts every submitted mode; the paper plots the
+#: rate against k and does not say which k its table uses: we take the 15 likeliest (its largest k),
+#: so models with many modes (CoverNet: 64) are compared on the same number of trajectories
 OFFROAD_K = 15
+#: points checked per 0.5 s segment of a predicted path (linear interpolation between samples)
+SUBSTEPS = 5
 PHYSICS = ("cv", "oracle")
 
 
@@ -76,9 +82,9 @@ def _resolve_models(spec: list[str], runs: Path, device: torch.device, dt: float
                 path = runs / item
             model, ck = load_run(path)
             model.to(device)
-            if ck["data"]["future_steps"] != steps:
-                raise ValueError(f"--models {item!r}: trained for {ck['data']['future_steps']} future steps, "
-                                 f"the data has {steps}")
+            if ck["data"]["future_steps"] != steps or abs(1.0 / ck["data"]["history_hz"] - dt) > 1e-9:
+                raise ValueError(f"--models {item!r}: trained for {ck['data']['future_steps']} future steps at "
+                                 f"{ck['data']['history_hz']} Hz, the data has {steps} at {1.0 / dt:g} Hz")
             name = ck["model_name"]  # a second run of the same model is told apart by its folder
             if name in seen:
                 name = f"{name}:{path.name}"
@@ -94,7 +100,8 @@ def _learned(model: torch.nn.Module, device: torch.device):
     def predict(batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         b = {k: v.to(device) for k, v in batch.items()}
         o = model(b)
-        return {"traj": o["traj"].float().cpu(), "probs": o["probs"].float().cpu()}
+        # rank by logits where a model has them: a float32 softmax over many modes can round to ties
+        return {"traj": o["traj"].float().cpu(), "probs": o.get("logits", o["probs"]).float().cpu()}
 
     return predict
 
@@ -117,7 +124,13 @@ class _OffroadMasks:
             if r is None:
                 r = self.cache[lay] = Rasterizer(Layout(lay), w)
             r.drivable_mask(ds.inst["origin"][i], float(ds.inst["heading"][i]), out=masks[b])
-        pts = offroad_points(traj, masks, meters_per_pixel=w.meters_per_pixel, ahead_m=w.ahead_m, side_m=w.side_m)
+        # the path between samples counts too (the devkit interpolates it): the origin, the samples and
+        # SUBSTEPS - 1 linear points in between each pair, so a cut corner is seen
+        path = np.concatenate((np.zeros_like(traj[:, :, :1]), traj), 2)
+        a = np.arange(1, SUBSTEPS + 1) / SUBSTEPS
+        dense = (path[:, :, :-1, None] * (1 - a)[:, None] + path[:, :, 1:, None] * a[:, None]).reshape(
+            *traj.shape[:2], -1, 2)
+        pts = offroad_points(dense, masks, meters_per_pixel=w.meters_per_pixel, ahead_m=w.ahead_m, side_m=w.side_m)
         return pts.any(-1)
 
 

@@ -109,6 +109,8 @@ class TrainConfig(ConfigBase):
             _fail(cn, "schedule", f"{self.schedule!r} is not one of {', '.join(_SCHEDULES)}")
         if self.select_metric not in _metric_names() + ["val_loss"]:
             _fail(cn, "select_metric", f"{self.select_metric!r} is not one of val_loss, {', '.join(_metric_names())}")
+        if self.schedule != "step" and self.step_epochs != 10:
+            _fail(cn, "step_epochs", f"applies to schedule 'step' only (schedule is {self.schedule!r})")
         for n in ("augment_flip", "channels_last", "bf16"):
             if not isinstance(getattr(self, n), bool):
                 _fail(cn, n, f"must be true or false, got {getattr(self, n)!r}")
@@ -176,15 +178,18 @@ class _Dist:
         return self.rank == 0
 
 
-def _init_distributed(device: str) -> _Dist:
+def _init_distributed(dev: torch.device) -> _Dist:
+    """Join the process group torchrun describes (nothing to do for a single process): nccl for
+    CUDA devices, gloo for CPU."""
     world = int(os.environ.get("WORLD_SIZE", "1"))
     if world <= 1:
         return _Dist()
     import torch.distributed as dist
 
-    backend = "nccl" if device.startswith("cuda") else "gloo"
+    if dev.type == "cuda":
+        torch.cuda.set_device(dev)
     if not dist.is_initialized():
-        dist.init_process_group(backend)
+        dist.init_process_group("nccl" if dev.type == "cuda" else "gloo")
     return _Dist(dist.get_rank(), dist.get_world_size(), int(os.environ.get("LOCAL_RANK", "0")))
 
 
@@ -215,11 +220,13 @@ def _versions() -> dict[str, str]:
     return out
 
 
-def _lr_factor(cfg: TrainConfig, step: int, steps_per_epoch: int) -> float:
+def _lr_factor(cfg: TrainConfig, step: int, steps_per_epoch: int, horizon: int) -> float:
+    """Learning-rate multiplier at optimizer step ``step``; ``horizon`` is the epoch budget the run
+    started with (a resumed run with more epochs continues at the schedule's final rate)."""
     warm = min(1.0, (step + 1) / cfg.warmup_steps) if cfg.warmup_steps else 1.0
     epoch = step / max(steps_per_epoch, 1)
     if cfg.schedule == "cosine":
-        t = min(epoch / cfg.epochs, 1.0)
+        t = min(epoch / horizon, 1.0)
         sched = 0.01 + 0.99 * 0.5 * (1 + math.cos(math.pi * t))
     elif cfg.schedule == "step":
         sched = 0.1 ** int(epoch // cfg.step_epochs)
@@ -236,15 +243,22 @@ def _to(batch: dict[str, torch.Tensor], device: torch.device, channels_last: boo
 
 
 def _atomic_save(obj: Any, path: Path) -> None:
+    """Written whole under a temporary name, then renamed: a crash leaves the old file or the new."""
     tmp = path.with_name(path.name + ".tmp")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
+    try:
+        torch.save(obj, tmp)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
 
 
 def _atomic_write_text(path: Path, text: str) -> None:
     tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
+    try:
+        tmp.write_text(text)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
 
 
 def _data_identity(ds: PredictionDataset) -> dict[str, Any]:
@@ -277,8 +291,11 @@ def load_checkpoint(path: str | os.PathLike, model_name: str | None = None) -> d
 
 
 def model_from_checkpoint(ck: dict[str, Any]) -> torch.nn.Module:
+    mc = dict(ck["model_config"])
+    if isinstance(mc.get("backbone"), dict):  # the weights come from the checkpoint, not the pretrained file
+        mc["backbone"] = {**mc["backbone"], "pretrained": None}
     try:
-        model = build_model(ck["model_name"], ck["model_config"])
+        model = build_model(ck["model_name"], mc)
         model.load_state_dict(ck["model_state"])
     except (ValueError, RuntimeError) as e:
         raise CheckpointError(f"checkpoint of {ck['model_name']!r} does not fit this version's model ({e})") from e
@@ -301,11 +318,13 @@ class _Validator:
     split, all-reduced over processes: the means are exact, with no padding."""
 
     def __init__(self) -> None:
-        self.sums: dict[str, float] = {}
+        # every key from the start: a process with an empty share still sends a full vector
+        self.sums: dict[str, float] = dict.fromkeys(_metric_names() + ["val_loss"], 0.0)
         self.n = 0
 
     def add(self, out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor], loss: float) -> None:
-        per = per_instance_topk(out["traj"].float().cpu().numpy(), out["probs"].float().cpu().numpy(),
+        scores = out.get("logits", out["probs"])  # ranks like probs, without softmax ties
+        per = per_instance_topk(out["traj"].float().cpu().numpy(), scores.float().cpu().numpy(),
                                 batch["future"].cpu().numpy(), VAL_KS)
         B = len(batch["future"])
         for k, v in per.items():
@@ -313,9 +332,9 @@ class _Validator:
         self.sums["val_loss"] = self.sums.get("val_loss", 0.0) + loss * B
         self.n += B
 
-    def result(self, dist: _Dist) -> dict[str, float]:
+    def result(self, dist: _Dist, dev: torch.device) -> dict[str, float]:
         keys = sorted(self.sums)
-        vec = torch.tensor([self.sums[k] for k in keys] + [float(self.n)], dtype=torch.float64)
+        vec = torch.tensor([self.sums[k] for k in keys] + [float(self.n)], dtype=torch.float64, device=dev)
         if dist.world > 1:
             import torch.distributed as tdist
 
@@ -333,8 +352,8 @@ def train(data: str | os.PathLike, model_name: str, config: TrainConfig, out: st
     if model_name not in MODELS:
         model_config(model_name)  # raises the unknown-model error with a hint
     mcfg = model_config(model_name, config.model)
-    dist = _init_distributed(device)
-    dev = resolve_device(device, dist.local_rank)
+    dev = resolve_device(device, int(os.environ.get("LOCAL_RANK", "0")))
+    dist = _init_distributed(dev)
     out = Path(out)
     ck = None
     if resume:
@@ -347,11 +366,19 @@ def train(data: str | os.PathLike, model_name: str, config: TrainConfig, out: st
     train_ds = PredictionDataset(data, "train", raster=raster, augment_flip=config.augment_flip, seed=config.seed)
     val_ds = PredictionDataset(data, "val", raster=raster, verify=False)
     ident = _data_identity(train_ds)
-    if ck is not None and ck["data"]["raster"] != ident["raster"]:
-        raise CheckpointError(f"{data}: its rasters ({ident['raster']}) differ from the checkpoint's "
-                              f"({ck['data']['raster']})")
+    if ck is not None:
+        for key in ("root", "preset", "schema", "raster", "history_steps", "future_steps", "history_hz"):
+            if ck["data"].get(key) != ident[key]:
+                raise CheckpointError(f"--data {data}: its {key} ({ident[key]}) differs from the checkpoint's "
+                                      f"({ck['data'].get(key)}); resume on the dataset the run was trained on")
+        if ck["world_size"] != dist.world:
+            raise CheckpointError(f"the run was trained by {ck['world_size']} process(es), this is {dist.world}: "
+                                  "resume with the same number, so the epoch order and schedule stay exact")
     if ident["future_steps"] != mcfg.future_steps:
-        mcfg = mcfg.replace(future_steps=ident["future_steps"])  # the data decides the horizon
+        if "future_steps" in config.model:
+            raise ValueError(f"model.future_steps is {mcfg.future_steps}, but {data} has "
+                             f"{ident['future_steps']} future steps per instance")
+        mcfg = mcfg.replace(future_steps=ident["future_steps"])  # unset: the data decides the horizon
     if mcfg.backbone.in_channels != 9:
         raise ValueError(f"model backbone.in_channels is {mcfg.backbone.in_channels}; the rasters have 9 channels")
 
@@ -368,7 +395,8 @@ def train(data: str | os.PathLike, model_name: str, config: TrainConfig, out: st
     if dist.world > 1:
         ddp = torch.nn.parallel.DistributedDataParallel(model, device_ids=[dev.index] if dev.type == "cuda" else None)
     opt = torch.optim.Adam(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
-    state = {"epoch": 0, "step": 0, "best": math.inf, "best_epoch": -1, "bad_epochs": 0, "history": []}
+    state = {"epoch": 0, "step": 0, "best": math.inf, "best_epoch": -1, "bad_epochs": 0, "history": [],
+             "schedule_epochs": config.epochs}
     if ck is not None:
         opt.load_state_dict(ck["optimizer_state"])
         state.update({k: ck["state"][k] for k in state})
@@ -377,7 +405,8 @@ def train(data: str | os.PathLike, model_name: str, config: TrainConfig, out: st
     sampler = torch.utils.data.DistributedSampler(train_ds, num_replicas=dist.world, rank=dist.rank, shuffle=True,
                                                   seed=config.seed, drop_last=False)
     loader_kw = {"num_workers": config.num_workers, "collate_fn": collate, "pin_memory": dev.type == "cuda",
-                 "persistent_workers": config.num_workers > 0}
+                 # augmentation draws per epoch (set_epoch): workers must be forked again each epoch
+                 "persistent_workers": config.num_workers > 0 and not config.augment_flip}
     train_dl = torch.utils.data.DataLoader(train_ds, batch_size=config.batch_size, sampler=sampler, **loader_kw)
     val_idx = list(range(dist.rank, len(val_ds), dist.world))
     val_dl = torch.utils.data.DataLoader(torch.utils.data.Subset(val_ds, val_idx), batch_size=config.batch_size,
@@ -392,7 +421,7 @@ def train(data: str | os.PathLike, model_name: str, config: TrainConfig, out: st
         _atomic_write_text(out / "config.json", json.dumps(run_cfg, indent=2) + "\n")
         from torch.utils.tensorboard import SummaryWriter
 
-        writer = SummaryWriter(str(out / "tb"), purge_step=state["step"] if ck is not None else None)
+        writer = SummaryWriter(str(out / "tb"), purge_step=state["step"] + 1 if ck is not None else None)
     def amp():
         return torch.autocast(dev.type, dtype=torch.bfloat16) if config.bf16 else contextlib.nullcontext()
 
@@ -402,6 +431,7 @@ def train(data: str | os.PathLike, model_name: str, config: TrainConfig, out: st
             if config.patience and state["bad_epochs"] >= config.patience:
                 break
             sampler.set_epoch(epoch)
+            train_ds.set_epoch(epoch)
             ddp.train()
             bar = tqdm(total=steps_per_epoch, desc=f"{model_name} epoch {epoch + 1}/{config.epochs}", unit="batch",
                        disable=not (progress and dist.main), dynamic_ncols=True, leave=False)
@@ -411,7 +441,8 @@ def train(data: str | os.PathLike, model_name: str, config: TrainConfig, out: st
                     break
                 batch = _to(batch, dev, config.channels_last)
                 for g in opt.param_groups:
-                    g["lr"] = config.lr * _lr_factor(config, state["step"], steps_per_epoch)
+                    g["lr"] = config.lr * _lr_factor(config, state["step"], steps_per_epoch,
+                                                          state["schedule_epochs"])
                 with amp():
                     o = ddp(batch)
                 o = {k: v.float() for k, v in o.items()}
@@ -460,8 +491,7 @@ def train(data: str | os.PathLike, model_name: str, config: TrainConfig, out: st
                 _atomic_save(ckpt, out / "last.pt")
                 if improved:
                     _atomic_save(ckpt, out / "best.pt")
-                with open(out / "metrics.jsonl", "a") as f:
-                    f.write(json.dumps(rec) + "\n")
+                _atomic_write_text(out / "metrics.jsonl", "".join(json.dumps(r) + "\n" for r in state["history"]))
                 if progress:
                     shown = [m for m in ("minADE_1", "minADE_5", "minFDE_1", "missrate_5_2")
                              if m != config.select_metric]
@@ -492,7 +522,7 @@ def _validate(ddp, model, dl, dev, config: TrainConfig, dist: _Dist, progress: b
             o = model(batch)  # no gradient sync needed: the unwrapped module
         o = {k: x.float() for k, x in o.items()}
         v.add(o, batch, float(model.loss(o, batch)["loss"]))
-    return v.result(dist)
+    return v.result(dist, dev)
 
 
 def _check_compatible(ck: dict[str, Any], mcfg, config: TrainConfig, path: Path) -> None:

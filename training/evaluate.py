@@ -31,7 +31,7 @@ from envs.raster import Rasterizer
 from predictor.metrics import offroad_points, per_instance_topk, rank_modes
 from predictor.physics import ConstantVelocity, PhysicsOracle
 
-from .datagen import MANEUVERS, SPLITS
+from .datagen import MANEUVERS, SPLITS, _atomic_write_bytes
 from .dataset import PredictionDataset, collate
 from .train import load_run, resolve_device
 
@@ -262,9 +262,7 @@ def _write(out: Path, rep: dict) -> None:
                                                              "curves", "by_maneuver")}, indent=2) + "\n"}
     img = line_panels(
         [("MinADE_k (m)", "minADE_{}"), ("MissRate_k,2", "missrate_{}_2"), ("Off-road rate (top k)", "offroad_{}")],
-        {name: c for name, c in rep["curves"].items()}, KS)
+        rep["curves"], KS)
     write_png(out / "metrics_vs_k.png", img)
     for name, text in files.items():  # each written whole under a temporary name, then renamed
-        tmp = out / (name + ".tmp")
-        tmp.write_text(text)
-        os.replace(tmp, out / name)
+        _atomic_write_bytes(out / name, text.encode())

@@ -34,6 +34,7 @@ from envs.config import ConfigBase, RasterConfig, _fail
 from predictor.metrics import per_instance_topk
 from predictor.registry import MODELS, build_model, model_config
 
+from .datagen import _atomic_write_bytes
 from .dataset import PredictionDataset, collate
 
 __all__ = ["TrainConfig", "TRAIN_PRESETS", "train_config", "train", "load_checkpoint", "load_run", "CheckpointError",
@@ -253,12 +254,7 @@ def _atomic_save(obj: Any, path: Path) -> None:
 
 
 def _atomic_write_text(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    try:
-        tmp.write_text(text)
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
+    _atomic_write_bytes(path, text.encode())
 
 
 def _data_identity(ds: PredictionDataset) -> dict[str, Any]:

@@ -165,7 +165,7 @@ class _FittedSet(_RasterHead):
         if f.ndim != 3 or f.shape[1:] != (c.future_steps, 2):
             raise ValueError(f"futures must have shape [N, {c.future_steps}, 2], got {f.shape}")
         if len(f) < need:
-            raise ValueError(f"{type(self).__name__}: {len(f)} training futures cannot give {need} distinct modes")
+            raise ValueError(f"{type(self).__name__}: {len(f)} training futures are fewer than its {need} modes")
         return f
 
 

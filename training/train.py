@@ -345,9 +345,7 @@ def train(data: str | os.PathLike, model_name: str, config: TrainConfig, out: st
     final summary (best metric, epochs run). ``resume``: True for ``out/last.pt`` or a checkpoint path."""
     from tqdm import tqdm
 
-    if model_name not in MODELS:
-        model_config(model_name)  # raises the unknown-model error with a hint
-    mcfg = model_config(model_name, config.model)
+    mcfg = model_config(model_name, config.model)  # an unknown model is an error with a hint
     dev = resolve_device(device, int(os.environ.get("LOCAL_RANK", "0")))
     dist = _init_distributed(dev)
     out = Path(out)

@@ -636,9 +636,15 @@ class World:
         self._hist_key = None  # cached histories hold this slot's validity
         self.speed[i] = self.accel[i] = self.yaw_rate[i] = 0.0
         self._s_end[i] = np.inf
+        # a free slot still takes part in the table look-ups of the kernels (without bounds checks)
+        # and of _refresh_pairs: point it at path 0, which every layout has, so that no index from
+        # an earlier layout survives into the next one
+        self.path[i] = 0
+        self.s[i] = 0.0
         self._park_body(i)
         V = self.V
         if i < V:
+            self._base[i] = 0
             self.a_max[i], self.v_des[i], self._k_head[i] = 0.0, 1.0, 0.0
             self._steer_c[i] = self._veh_act_f[i] = 0.0
             self.lat_err[i] = 0.0
@@ -658,6 +664,7 @@ class World:
                 self.ext_auto_steer[i] = False
                 self._n_external -= 1
         else:
+            self._ped_base[i - V] = 0
             self._ped_walk_speed[i - V] = 0.0
             self._ped_act_f[i - V] = 0.0
             self._ped_s_hold[i - V] = np.inf

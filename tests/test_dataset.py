@@ -105,18 +105,17 @@ def test_loader_workers_and_determinism(tiny):
     assert len(a) == len(b) == (len(ds) + 15) // 16
     for x, y in zip(a, b, strict=True):
         torch.testing.assert_close(x, y)
-    flip = PredictionDataset(root, "train", augment_flip=True, seed=1)
-    mirrored = 0
-    for i in range(16):
-        a, b = flip[i], ds[i]
-        torch.testing.assert_close(a["future"][:, 1], b["future"][:, 1])
-        if a["future"][:, 0].equal(-b["future"][:, 0]) and not a["future"][:, 0].equal(b["future"][:, 0]):
-            mirrored += 1
-            assert a["raster"].equal(b["raster"].flip(-1))
-        else:
-            assert a["future"].equal(b["future"])
-    assert 0 < mirrored < 16  # about half, and reproducibly so:
-    assert flip[0]["future"].equal(PredictionDataset(root, "train", augment_flip=True, seed=1)[0]["future"])
+
+
+def test_flip_augmentation_is_removed_with_a_reason(tiny):
+    _, root, _ = tiny
+    with pytest.raises(ValueError, match="augment_flip was removed: mirroring a keep-right world gives keep-left"):
+        PredictionDataset(root, "train", augment_flip=True)
+    ds = PredictionDataset(root, "train", with_raster=False)
+    x0 = ds.__getitems__(list(range(len(ds))))["future"]
+    ds.set_epoch(3)  # no item depends on the epoch any more
+    assert ds.__getitems__(list(range(len(ds))))["future"].equal(x0)
+    assert x0.equal(torch.from_numpy(ds.inst["future"]))  # as stored: nothing mirrored
 
 
 def test_bad_inputs_name_the_thing_at_fault(tiny, tmp_path):
@@ -169,15 +168,14 @@ def test_interrupted_generation_resumes_to_the_same_result(tmp_path):
 
 def test_batched_fetch_matches_single_items(tiny):
     _, root, _ = tiny
-    for flip in (False, True):
-        ds = PredictionDataset(root, "val", augment_flip=flip, seed=4)
-        idx = [0, 5, 9, 17]
-        batch = ds.__getitems__(idx)
-        ref = collate([ds[i] for i in idx])
-        assert set(batch) == set(ref)
-        for k in ref:
-            assert batch[k].equal(ref[k]), k
-        assert collate(batch) is batch
+    ds = PredictionDataset(root, "val")
+    idx = [0, 5, 9, 17]
+    batch = ds.__getitems__(idx)
+    ref = collate([ds[i] for i in idx])
+    assert set(batch) == set(ref)
+    for k in ref:
+        assert batch[k].equal(ref[k]), k
+    assert collate(batch) is batch
 
 
 def test_cli_generate_and_stats(tiny, tmp_path, capsys):
@@ -193,16 +191,3 @@ def test_cli_generate_and_stats(tiny, tmp_path, capsys):
     assert main(["generate", "--preset", "nuscenes", "--out", str(root), "--quiet"]) == 2
     assert "holds another dataset" in capsys.readouterr().err
     assert main(["generate", "--preset", "galaxy", "--out", str(tmp_path / "x"), "--quiet"]) == 2
-
-
-def test_flips_are_drawn_per_epoch(tiny):
-    _, root, _ = tiny
-    ds = PredictionDataset(root, "train", augment_flip=True, seed=1, with_raster=False)
-    idx = list(range(len(ds)))
-    x0 = ds.__getitems__(idx)["future"][:, -1, 0]
-    ds.set_epoch(1)
-    x1 = ds.__getitems__(idx)["future"][:, -1, 0]
-    moving = x0.abs() > 0.1
-    assert (x0[moving] != x1[moving]).any() and (x0[moving] == x1[moving]).any()
-    ds.set_epoch(0)
-    assert ds.__getitems__(idx)["future"][:, -1, 0].equal(x0)

@@ -17,7 +17,12 @@ from envs.raster import Rasterizer
 
 from .datagen import SPLITS, ManifestError, _sha256, load_manifest
 
-__all__ = ["PredictionDataset", "collate"]
+__all__ = ["PredictionDataset", "collate", "FLIP_REMOVED"]
+
+#: the error for the removed flip augmentation (also for a training config that still sets it)
+FLIP_REMOVED = ("augment_flip was removed: mirroring a keep-right world gives keep-left traffic, a sample this "
+                "world cannot produce (the mirror also left lane-direction codes and left/right maneuver labels "
+                "unmirrored); drop the setting")
 
 
 class PredictionDataset(torch.utils.data.Dataset):
@@ -31,14 +36,20 @@ class PredictionDataset(torch.utils.data.Dataset):
 
     Arguments: ``root`` (a folder written by :func:`training.datagen.generate`), ``split``,
     ``raster`` (a :class:`RasterConfig` or dict; default: the dataset's), ``grid`` (M, N),
-    ``verify`` (check every shard's hash on opening), ``with_raster``, and augmentation off by
-    default: ``augment_flip`` (mirror left/right with probability 0.5, seeded by ``seed``, the epoch
-    (:meth:`set_epoch`) and the index, so an epoch is reproducible).
+    ``verify`` (check every shard's hash on opening) and ``with_raster``.
+
+    There is no augmentation. ``augment_flip`` (a left/right mirror) was removed: mirroring a
+    keep-right world gives keep-left traffic, a sample this world cannot produce (and the mirror also
+    left the lane-direction codes and the maneuver labels unmirrored). Passing ``augment_flip=True``
+    is an error; ``augment_flip=False`` and ``seed`` are accepted, and do nothing, only until the
+    training loop stops passing them.
     """
 
     def __init__(self, root: str | os.PathLike, split: str, *, raster: RasterConfig | dict | None = None,
                  grid: tuple[int, int] = (28, 28), verify: bool = True, with_raster: bool = True,
                  augment_flip: bool = False, seed: int = 0):
+        if augment_flip is not False:
+            raise ValueError(FLIP_REMOVED)
         if split not in SPLITS:
             raise ValueError(f"split {split!r} does not exist; splits: {', '.join(SPLITS)}")
         self.root = Path(root)
@@ -56,8 +67,6 @@ class PredictionDataset(torch.utils.data.Dataset):
             raise ValueError(f"grid must be two positive integers (M, N), got {grid!r}")
         self.grid = tuple(grid)
         self.with_raster = with_raster
-        self.augment_flip = augment_flip
-        self.seed = seed
         self.epoch = 0
         self._load(man["splits"][split], split, verify)
         self._rasterizers: dict[int, Rasterizer] = {}
@@ -135,9 +144,8 @@ class PredictionDataset(torch.utils.data.Dataset):
             self._rasterizer(ep).set_signals(tr["vsig"][k, :narm], tr["psig"][k, :narm])
 
     def set_epoch(self, epoch: int) -> None:
-        """Augmentation draws depend on (seed, epoch, index): each epoch mirrors a different half,
-        reproducibly. DataLoader workers see a new epoch only if forked after this call (no
-        ``persistent_workers``)."""
+        """Record the epoch (the training loop calls this as it does a sampler's). No item depends on
+        it: the dataset has no random augmentation."""
         self.epoch = int(epoch)
 
     def __len__(self) -> int:
@@ -171,14 +179,6 @@ class PredictionDataset(torch.utils.data.Dataset):
         fut = I["future"][i].copy()
         mask = I["nb_mask"][i]
         cls = I["nb_cls"][i]
-        flip = False
-        if self.augment_flip:
-            flip = bool(np.random.default_rng((self.seed, self.epoch, i)).random() < 0.5)
-            if flip:  # mirror x (and the yaw rates) in the target frame
-                for arr in (hist, nb):
-                    arr[..., 0] *= -1
-                    arr[..., 4] *= -1
-                fut[..., 0] *= -1
         cell = np.where((cls >= 0)[:, None], self.cells(nb[:, -1, :2]), -1)
         item = {
             "history": torch.from_numpy(hist), "neighbours": torch.from_numpy(nb),
@@ -188,8 +188,6 @@ class PredictionDataset(torch.utils.data.Dataset):
         }
         if self.with_raster:
             ras, dist = self.raster(i)
-            if flip:
-                ras, dist = ras[:, :, ::-1].copy(), dist[:, ::-1].copy()
             item["raster"] = torch.from_numpy(ras)
             item["distance"] = torch.from_numpy(dist)
         return item
@@ -227,14 +225,6 @@ class PredictionDataset(torch.utils.data.Dataset):
         a["neighbour_class"][...] = cls
         a["maneuver"][...] = I["maneuver"][idx]
         a["agent_class"][...] = I["cls"][idx]
-        flip = np.zeros(B, bool)
-        if self.augment_flip:
-            flip = np.array([np.random.default_rng((self.seed, self.epoch, int(i))).random() < 0.5 for i in idx], bool)
-            sign = np.where(flip, -1.0, 1.0).astype(np.float32)
-            for arr in (hist, nb):
-                arr[..., 0] *= sign.reshape(-1, *([1] * (arr.ndim - 2)))
-                arr[..., 4] *= sign.reshape(-1, *([1] * (arr.ndim - 2)))
-            fut[..., 0] *= sign[:, None]
         a["neighbour_cell"][...] = np.where((cls >= 0)[..., None], self.cells(nb[:, :, -1, :2]), -1)
         if self.with_raster:
             ras, dist = a["raster"], a["distance"]
@@ -242,9 +232,6 @@ class PredictionDataset(torch.utils.data.Dataset):
             for b in np.argsort(self.episode_index[idx], kind="stable"):
                 i = idx[b]
                 self.raster(int(i), out=ras[b], distance_out=dist[b])
-                if flip[b]:
-                    ras[b] = ras[b, :, :, ::-1]
-                    dist[b] = dist[b, :, ::-1]
         return batch
 
     def raster(self, i: int, out: np.ndarray | None = None,

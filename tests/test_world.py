@@ -35,11 +35,11 @@ def long_runs():
     """10,000 simulated steps over random layouts (signalized and not) and seeds, checked as they run."""
     local = RasterConfig(meters_per_pixel=0.1, ahead_m=8.0, behind_m=8.0, side_m=4.0)
     report = {"contacts": [], "offroad": [], "ped_on_road": [], "turns": set(), "steps": 0, "agents": 0,
-              "unsignalized": 0, "peds": 0}
+              "unsignalized": 0, "peds": 0, "vehicle_checks": 0}
     for seed in range(5):
         rng = np.random.default_rng(100 + seed)
         layout = sample_layout(rng, signalized=seed % 2 == 0)
-        cfg = WorldConfig(layout=layout, traffic={"vehicle_rate_per_arm": 0.25, "pedestrian_rate_per_arm": 0.12,
+        cfg = WorldConfig(layout=layout, traffic={"vehicle_demand_vphpl": 450.0, "pedestrian_rate_per_arm": 0.12,
                                                   "max_vehicles": 30, "max_pedestrians": 16})
         world = World(cfg, seed=seed)
         report["unsignalized"] += not layout.signalized
@@ -47,6 +47,7 @@ def long_runs():
         for step in range(2000):
             world.step()
             if step % 10 == 0:
+                report["vehicle_checks"] += len(world.vehicle_slots)
                 for i in world.vehicle_slots:
                     if not _footprint_ok(raster, world, int(i)):
                         report["offroad"].append((seed, step, int(i)))
@@ -70,6 +71,7 @@ def test_ten_thousand_steps_without_collisions(long_runs):
 
 
 def test_vehicles_stay_on_the_drivable_area(long_runs):
+    assert long_runs["vehicle_checks"] > 10_000  # ~26k measured: the footprint check did run
     assert long_runs["offroad"] == []
 
 
@@ -103,6 +105,7 @@ def test_same_seed_same_state_different_seed_differs():
 def test_state_is_synced_with_pymunk():
     w = World(seed=3)
     w.step(7)
+    assert w.active.sum() >= 10
     for i in np.flatnonzero(w.active):
         b = w.bodies[i]
         assert (b.position.x, b.position.y) == tuple(w.pos[i])
@@ -111,7 +114,7 @@ def test_state_is_synced_with_pymunk():
 
 def test_contacts_are_detected_by_pymunk():
     """Two vehicles placed overlapping are reported, per agent, by pymunk's collision handler."""
-    cfg = WorldConfig(traffic={"warmup_s": 0.0, "vehicle_rate_per_arm": 0.0, "pedestrian_rate_per_arm": 0.0})
+    cfg = WorldConfig(traffic={"warmup_s": 0.0, "vehicle_demand_vphpl": 0.0, "pedestrian_rate_per_arm": 0.0})
     w = World(cfg, seed=0)
     i = w.spawn_vehicle(0, s=20.0, speed=0.0, external=True, auto_steer=True)
     j = w.spawn_vehicle(0, s=40.0, speed=0.0, external=True)
@@ -130,21 +133,19 @@ def test_contacts_are_detected_by_pymunk():
 def test_histories_in_target_frame():
     w = World(seed=5)
     w.step(3)  # not on a sample: histories refer to the latest 2 Hz sample
+    assert w.step_count % w.config.steps_per_sample != 0
     sampled = [int(i) for i in w.vehicle_slots if w.hist_id[w.hist_ptr, i] == w.agent_id[i]]
+    assert len(sampled) >= 5
     slot = max(sampled, key=lambda i: w.speed[i])
-    fresh = [int(i) for i in w.vehicle_slots if int(i) not in sampled]
-    for i in fresh:  # spawned after the latest sample: no target frame yet
-        with pytest.raises(ValueError, match="no sample"):
-            w.agent_histories(i)
     h = w.agent_histories(slot)
     tgt = h["target"]
     assert tgt.shape == (5, 5) and tgt.dtype == np.float32
     np.testing.assert_allclose(tgt[-1, :2], 0.0, atol=1e-5)  # at the origin at the prediction time
     assert h["target_valid"].all()
-    # moving forward: past positions lie behind (negative y), nearly on the y axis
-    if tgt[-1, 2] > 3.0:
-        assert (np.diff(tgt[:, 1]) > 0).all()
-        assert np.abs(tgt[:, 0]).max() < 0.5 * abs(tgt[0, 1]) + 0.5
+    # the fastest vehicle moves forward: past positions lie behind (negative y), nearly on the y axis
+    assert tgt[-1, 2] > 3.0 and (tgt[:, 2] > 1.0).all()
+    assert (np.diff(tgt[:, 1]) > 0).all()
+    assert np.abs(tgt[:, 0]).max() < 0.5 * abs(tgt[0, 1]) + 0.5
     n = h["neighbours"]
     assert n.shape[1:] == (5, 5) and len(n) == len(h["neighbour_cls"]) == len(h["neighbour_valid"])
     rc = w.config.raster
@@ -160,10 +161,18 @@ def test_histories_in_target_frame():
     np.testing.assert_allclose(cur[:, :2], exp, atol=1e-4)
     # classes include pedestrians somewhere in a busy junction
     assert set(np.unique(w.cls[w.active]).tolist()) >= {PEDESTRIAN}
+    # a vehicle placed after the latest sample has no target frame yet
+    placed = [w.spawn_vehicle(r) for r in range(len(w.layout.veh))]
+    placed = [i for i in placed if i >= 0]
+    assert placed, "no lane entry was free"
+    for i in placed:
+        assert w.hist_id[w.hist_ptr, i] != w.agent_id[i]
+        with pytest.raises(ValueError, match="no sample"):
+            w.agent_histories(i)
 
 
 def test_spawn_rejects_an_occupied_lane_entry():
-    cfg = WorldConfig(traffic={"warmup_s": 0.0, "vehicle_rate_per_arm": 0.0, "pedestrian_rate_per_arm": 0.0})
+    cfg = WorldConfig(traffic={"warmup_s": 0.0, "vehicle_demand_vphpl": 0.0, "pedestrian_rate_per_arm": 0.0})
     w = World(cfg, seed=0)
     assert w.spawn_vehicle(0) >= 0
     assert w.spawn_vehicle(0) == -1

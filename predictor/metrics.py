@@ -13,9 +13,14 @@ Shapes (``N`` instances, ``K`` modes, ``T`` future steps):
   underflow). NaN scores are rejected; ``-inf`` is allowed (such a mode ranks last).
 - ``gt``    ``[N, T, 2]`` ground-truth future positions.
 
-Ranking: modes are sorted by descending score; ties are broken by the lower mode index first (a
-stable sort), so the result is deterministic. The top-k modes are the first ``min(k, K)`` of that
-order: a ``k`` larger than ``K`` uses all ``K`` modes. ``k`` must be a positive int.
+Ranking: modes are sorted by descending score; tied modes rank the HIGHER mode index first, as the
+devkit's ``np.flip(probs.argsort(axis=-1), axis=-1)`` orders them (an ascending sort keeps ties in
+index order and the flip reverses them). The devkit's default quicksort is not a stable sort: numpy's
+classic introsort sorts rows of up to 16 by insertion, which keeps ties in index order, but the SIMD
+sorts of newer numpy (x86-simd-sort on AVX2/AVX-512 machines) do not, so there its tie order depends
+on the machine. We use a stable sort: the classic order, on every machine. The top-k modes are
+the first ``min(k, K)`` of that order: a ``k`` larger than ``K`` uses all ``K`` modes. ``k`` must be a
+positive int.
 
 Inputs may be numpy arrays or torch tensors (any device / float dtype); everything is computed in
 float64 numpy. The scalar metrics return Python floats (the mean over the N instances); the
@@ -28,7 +33,7 @@ Metric definitions, with ``P_k`` the top-k modes of an instance and ``e_t = ||tr
 - MissRate_{k,d} = mean_N [ min_{P_k} max_t e_t >= d ]   (exactly ``d`` IS a miss, as in the paper's
   equation and the devkit)
 - off-road rate = (number of top-k trajectories with any point off the drivable area) /
-  (N * min(k, K))
+  (N * min(k, K)); the devkit's rate counts every mode (:func:`per_instance_offroad` gives both)
 
 For evaluation over many ks use :func:`topk_metrics` (one sort, a cumulative min over the ranked
 modes) or :func:`per_instance_topk` to accumulate sums over batches / processes.
@@ -50,6 +55,7 @@ __all__ = [
     "miss_rate_k",
     "offroad_points",
     "offroad_rate",
+    "per_instance_offroad",
     "per_instance_topk",
     "topk_metrics",
     "metric_keys",
@@ -139,7 +145,7 @@ def _mean(x: np.ndarray) -> float:
 
 
 def rank_modes(probs) -> np.ndarray:
-    """Mode indices by descending score, ties broken by lower mode index first.
+    """Mode indices by descending score, tied modes higher index first (the devkit's order).
 
     probs: ``[N, K]`` scores (numpy or torch; probabilities, logits, anything ordered).
     Returns int64 numpy ``[N, K]``: ``order[n, 0]`` is the most probable mode of instance ``n``.
@@ -150,8 +156,8 @@ def rank_modes(probs) -> np.ndarray:
     p = p.astype(np.float64, copy=False)
     if np.isnan(p).any():
         raise ValueError("probs contains NaN; mode scores must be comparable")
-    # a stable ascending sort of -p keeps equal scores in index order
-    return np.argsort(-p, axis=1, kind="stable").astype(np.int64, copy=False)
+    # the devkit's flipped ascending argsort, made stable: equal scores end up in descending index order
+    return np.ascontiguousarray(np.argsort(p, axis=1, kind="stable")[:, ::-1]).astype(np.int64, copy=False)
 
 
 def _ranked_errors(traj: np.ndarray, probs: np.ndarray, gt: np.ndarray) -> tuple[np.ndarray, ...]:
@@ -289,6 +295,30 @@ def offroad_points(traj, drivable, *, meters_per_pixel: float, ahead_m: float, s
     ni = np.arange(n, dtype=np.int64)[:, None, None]
     on_road = m[ni, ri, ci] != 0
     return ~(inside & on_road)
+
+
+def per_instance_offroad(offroad, probs, ks) -> dict[str, np.ndarray]:
+    """Per-instance off-road fractions from per-trajectory flags, for every k in ``ks`` and over all modes.
+
+    offroad ``[N, K]`` bool (does trajectory k of instance n leave the drivable area), probs ``[N, K]``;
+    ks an int or a list of positive ints. Returns float64 numpy ``[N]`` arrays: ``"offroad_<k>"`` = the
+    fraction of the top ``min(k, K)`` modes that leave the road, and ``"offroad_all"`` = the fraction of
+    all K modes (the devkit's OffRoadRate per prediction). Average them over instances for the rates.
+    """
+    ks = _check_ks(ks)
+    off = _np(offroad, "offroad")
+    if off.ndim != 2 or off.shape[1] < 1:
+        raise ValueError(f"offroad must have shape [N, K] with K >= 1, got {tuple(off.shape)}")
+    if off.dtype != bool:
+        raise ValueError(f"offroad must be bool (one flag per trajectory), got dtype {off.dtype}")
+    p = _np(probs, "probs")
+    if p.shape != off.shape:
+        raise ValueError(f"probs must have shape [N, K] = {tuple(off.shape)} to match offroad, got {tuple(p.shape)}")
+    kk = off.shape[1]
+    ranked = np.take_along_axis(off, rank_modes(p), 1).cumsum(1, dtype=np.float64)
+    out = {f"offroad_{k}": ranked[:, min(k, kk) - 1] / min(k, kk) for k in ks}
+    out["offroad_all"] = ranked[:, -1] / kk
+    return out
 
 
 def offroad_rate(traj, probs, k: int, drivable, *, meters_per_pixel: float, ahead_m: float,

@@ -9,6 +9,7 @@ from predictor.metrics import (
     miss_rate_k,
     offroad_points,
     offroad_rate,
+    per_instance_offroad,
     per_instance_topk,
     rank_modes,
     topk_metrics,
@@ -29,14 +30,38 @@ def case():
     return traj, probs, gt
 
 
-def test_rank_modes_descending_and_stable():
+def test_rank_modes_descending_ties_to_the_higher_index():
     p = np.array([[0.2, 0.5, 0.2, 0.1], [1.0, 1.0, 1.0, 1.0]])
-    np.testing.assert_array_equal(rank_modes(p), [[1, 0, 2, 3], [0, 1, 2, 3]])
+    np.testing.assert_array_equal(rank_modes(p), [[1, 2, 0, 3], [3, 2, 1, 0]])
     np.testing.assert_array_equal(rank_modes(torch.tensor(p)), rank_modes(p))
-    # unsigned ints must not wrap around when negated
+    # unsigned ints must not wrap around
     np.testing.assert_array_equal(rank_modes(np.array([[1, 3, 2]], dtype=np.uint8)), [[1, 2, 0]])
+    # -inf ranks last
+    np.testing.assert_array_equal(rank_modes(np.array([[-np.inf, 0.0, -np.inf]])), [[1, 2, 0]])
     with pytest.raises(ValueError, match="NaN"):
         rank_modes(np.array([[0.1, np.nan]]))
+
+
+def _devkit_order(probs: np.ndarray) -> np.ndarray:
+    """The nuScenes devkit's ranking (eval/prediction/metrics.py, rank_metric_over_top_k_modes:
+    ``np.flip(probs.argsort(axis=-1), axis=-1)``), with the sort made stable, as numpy's classic
+    introsort is on rows of up to 16 (newer numpy's SIMD sorts are not, and differ by machine)."""
+    return np.flip(probs.argsort(axis=-1, kind="stable"), axis=-1)
+
+
+def test_ranking_matches_the_devkit_with_ties():
+    rng = np.random.default_rng(3)
+    for k in (2, 5, 16, 40):
+        p = rng.integers(0, 3, (200, k)).astype(np.float64)
+        np.testing.assert_array_equal(rank_modes(p), _devkit_order(p))
+    # its metrics, computed the devkit's way over tied probabilities, equal ours
+    n, k, t = 100, 6, 4
+    traj, gt = rng.normal(0, 2, (n, k, t, 2)), rng.normal(0, 2, (n, t, 2))
+    probs = rng.integers(0, 2, (n, k)).astype(np.float64)
+    ade = np.linalg.norm(traj - gt[:, None], axis=-1).mean(-1)
+    dev = np.minimum.accumulate(np.take_along_axis(ade, _devkit_order(probs), 1), axis=-1)
+    for kk in range(1, k + 1):
+        assert min_ade_k(traj, probs, gt, kk) == pytest.approx(dev[:, kk - 1].mean(), rel=1e-12)
 
 
 def test_topk_hand_computed(case):
@@ -67,13 +92,15 @@ def test_single_mode():
     assert miss_rate_k(traj, p, gt, 1, d=1.5) == 1.0
 
 
-def test_ties_go_to_lower_mode_index():
+def test_ties_go_to_the_higher_mode_index():
     gt = _line(0.0)[None]
     traj = np.stack([_line(3.0), _line(1.0), _line(0.0)])[None]
-    probs = np.array([[0.3, 0.3, 0.3]])  # all tied: mode 0 first, then 1, then 2
+    probs = np.array([[0.3, 0.3, 0.3]])  # all tied: mode 2 first, then 1, then 0
+    assert min_ade_k(traj, probs, gt, 1) == pytest.approx(0.0)
+    traj = np.stack([_line(0.0), _line(1.0), _line(3.0)])[None]
     assert min_ade_k(traj, probs, gt, 1) == pytest.approx(3.0)
     assert min_ade_k(traj, probs, gt, 2) == pytest.approx(1.0)
-    probs = np.array([[0.2, 0.4, 0.4]])  # modes 1 and 2 tied on top: mode 1 wins
+    probs = np.array([[0.4, 0.4, 0.2]])  # modes 0 and 1 tied on top: mode 1 wins
     assert min_ade_k(traj, probs, gt, 1) == pytest.approx(1.0)
 
 
@@ -230,3 +257,24 @@ def test_offroad_bad_inputs():
         offroad_rate(traj, probs, 0, np.ones((1, 3, 4), bool), **GRID)
     with pytest.raises(ValueError, match="probs"):
         offroad_rate(traj, np.ones((1, 3)), 1, np.ones((1, 3, 4), bool), **GRID)
+
+
+def test_per_instance_offroad_top_k_and_all_modes():
+    off = np.array([[False, True, True, False], [True, False, False, False]])
+    probs = np.array([[0.4, 0.3, 0.2, 0.1], [0.1, 0.2, 0.3, 0.4]])  # ranks 0, 1, 2, 3 and 3, 2, 1, 0
+    m = per_instance_offroad(off, probs, [1, 2, 3, 10])
+    np.testing.assert_allclose(m["offroad_1"], [0.0, 0.0])
+    np.testing.assert_allclose(m["offroad_2"], [0.5, 0.0])
+    np.testing.assert_allclose(m["offroad_3"], [2 / 3, 0.0])
+    np.testing.assert_allclose(m["offroad_10"], [0.5, 0.25])  # k > K: all 4
+    np.testing.assert_allclose(m["offroad_all"], [0.5, 0.25])  # every mode, whatever its rank
+    # a tie on top goes to the higher index
+    assert per_instance_offroad(np.array([[True, False]]), np.array([[0.5, 0.5]]), 1)["offroad_1"][0] == 0.0
+    with pytest.raises(ValueError, match="offroad must be bool"):
+        per_instance_offroad(off.astype(float), probs, 1)
+    with pytest.raises(ValueError, match="offroad must have shape"):
+        per_instance_offroad(off[0], probs, 1)
+    with pytest.raises(ValueError, match="probs must have shape"):
+        per_instance_offroad(off, probs[:, :3], 1)
+    with pytest.raises(ValueError, match="ks must be a positive int"):
+        per_instance_offroad(off, probs, [0])

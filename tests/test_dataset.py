@@ -12,6 +12,7 @@ from training.datagen import (
     generate,
     layout_pools,
     load_manifest,
+    maneuver_label,
     preset_config,
 )
 from training.dataset import PredictionDataset, collate
@@ -34,6 +35,41 @@ def test_small_preset_generates_exact_split_sizes(tiny):
     for s, n in zip(SPLITS, cfg.split_sizes, strict=True):
         assert man["splits"][s]["instances"] == n
         assert len(PredictionDataset(root, s, with_raster=False)) == n
+
+
+def _turn(s_m: np.ndarray, radius: float, angle: float, side: float) -> np.ndarray:
+    """Target-frame points after ``s_m`` m of travel from the origin (heading +y) along an arc of
+    ``radius`` m turning ``angle`` rad left (side -1) or right (+1), then straight on: on the arc
+    x = side * R (1 - cos th), y = R sin th, th = s / R; after it, along (side * sin, cos) of the angle."""
+    th = np.minimum(s_m / radius, angle)
+    p = np.stack((side * radius * (1 - np.cos(th)), radius * np.sin(th)), 1)
+    extra = np.maximum(s_m - radius * angle, 0.0)
+    return p + extra[:, None] * np.array([side * np.sin(angle), np.cos(angle)])
+
+
+def test_maneuver_labels_from_the_motion():
+    t = np.arange(1, 13) * 0.5  # the 12 future samples, s
+    assert maneuver_label(np.stack((np.zeros(12), 5.0 * t), 1)) == 1  # straight at 5 m/s
+    # a 90 degree turn at 5 m/s on a 10 m radius, then straight on
+    assert maneuver_label(_turn(5.0 * t, 10.0, np.pi / 2, -1.0)) == 0
+    assert maneuver_label(_turn(5.0 * t, 10.0, np.pi / 2, 1.0)) == 2
+    # turns left at 6 m/s, braking at 1.5 m/s^2 to a stop 4 s in (12 m, 86 degrees round an 8 m
+    # radius); it stands for the last 2 s: the last second's displacement is zero
+    tb = np.minimum(t, 4.0)
+    stop_in_left = _turn(6.0 * tb - 0.75 * tb ** 2, 8.0, np.pi / 2, -1.0)
+    assert np.abs(stop_in_left[-1] - stop_in_left[-3]).max() == 0.0
+    assert maneuver_label(stop_in_left) == 0
+    # stops 45 degrees into a right turn at 4 m/s and stands the last 3 s, with 5 cm of contact jitter
+    stop_in_right = _turn(np.minimum(4.0 * t, 10.0 * np.pi / 4), 10.0, np.pi / 2, 1.0)
+    stop_in_right[t > 3.0] += 0.05 * np.cos(7 * t[t > 3.0])[:, None]
+    assert maneuver_label(stop_in_right) == 2
+    # a 20 degree bend is straight, also when it stops in it
+    assert maneuver_label(_turn(5.0 * t, 15.0, np.radians(20), -1.0)) == 1
+    assert maneuver_label(_turn(np.minimum(5.0 * t, 15.0 * np.radians(20)), 15.0, np.pi / 2, -1.0)) == 1
+    # stopped: stands, creeps under 2 m, or jitters in a queue
+    assert maneuver_label(np.zeros((12, 2))) == 3
+    assert maneuver_label(np.stack((np.zeros(12), np.linspace(0.1, 1.8, 12)), 1)) == 3
+    assert maneuver_label(np.stack((0.6 * (np.arange(12) % 2), 0.6 * (np.arange(12) % 2)), 1)) == 3
 
 
 def test_shards_round_trip_exactly(tiny):
@@ -156,6 +192,7 @@ def test_interrupted_generation_resumes_to_the_same_result(tmp_path):
     assert not load_manifest(a).get("complete")
     with pytest.raises(ManifestError, match="not finished"):
         PredictionDataset(a, "train")
+    (a / "val").mkdir(exist_ok=True)  # (two shards may all be train shards)
     (a / "val" / ".shard-00009.npz.x.tmp").write_bytes(b"half-written")  # debris of a killed writer
     ma = generate(cfg, a, workers=2, progress=False)
     mb = generate(cfg, b, workers=1, progress=False)

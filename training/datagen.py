@@ -32,7 +32,7 @@ from envs.layout import sample_layout
 from envs.world import World
 
 __all__ = ["DatasetConfig", "PRESETS", "SPLITS", "SCHEMA_VERSION", "generate", "load_manifest",
-           "ManifestError", "rollout_episode", "extract_instances"]
+           "ManifestError", "rollout_episode", "extract_instances", "maneuver_label"]
 
 SCHEMA_VERSION = 1
 SPLITS = ("train", "val", "test", "test_unseen")
@@ -227,16 +227,40 @@ def extract_instances(tracks: dict[str, np.ndarray], cfg: DatasetConfig) -> dict
             for key, v in rows.items()}
 
 
+#: m: a future that never leaves this radius of the origin is "stopped"
+STOPPED_RADIUS_M = 2.0
+#: m: a future step (0.5 s at 2 Hz) at least this long is motion (0.5 m/s); shorter ones are standing
+MOVING_STEP_M = 0.25
+#: m: the final heading is the direction of this much travel, up to the end of the last moving step
+HEADING_CHORD_M = 1.0
+#: rad: a heading change beyond this is a turn
+TURN_RAD = float(np.radians(30.0))
+
+
 def maneuver_label(future: np.ndarray) -> int:
-    """0 left, 1 straight, 2 right (by the heading change over the future), 3 stopped (< 2 m)."""
-    step = np.diff(np.vstack(([0.0, 0.0], future)), axis=0)
-    if np.hypot(step[:, 0], step[:, 1]).sum() < 2.0:
+    """The maneuver of a target-frame future ``[F, 2]`` (m; +y ahead, +x right): 3 ``stopped`` if it
+    never leaves ``STOPPED_RADIUS_M`` of the origin, else 0 ``left``, 1 ``straight`` or 2 ``right`` by
+    the heading change (counter-clockwise positive, beyond +-``TURN_RAD`` a turn) from the target's
+    heading at t_pred to its heading at the end of its motion: the direction of its last
+    ``HEADING_CHORD_M`` of travel up to the end of its last moving step (>= ``MOVING_STEP_M``; the last
+    step if it only creeps). So a vehicle that turns and then stops mid-turn keeps its turn, and the
+    standing samples at the end of a future (or a held vehicle's jitter) do not decide its heading.
+    """
+    path = np.vstack((np.zeros((1, 2)), np.asarray(future, np.float64)))  # [F+1, 2]: from the origin
+    if np.hypot(path[:, 0], path[:, 1]).max() < STOPPED_RADIUS_M:
         return 3
-    d = future[-1] - future[-3] if len(future) >= 3 else future[-1]
+    step = np.hypot(*np.diff(path, axis=0).T)  # [F]
+    moving = np.flatnonzero(step >= MOVING_STEP_M)
+    end = int(moving[-1]) + 1 if len(moving) else len(step)  # path index where the last moving step ends
+    # walk back from `end` until the travelled distance reaches the chord (or the origin)
+    back = np.cumsum(step[:end][::-1])  # travel from `end` back to path[end - 1 - j]
+    j = int(np.searchsorted(back, HEADING_CHORD_M))
+    start = max(end - 1 - j, 0)
+    d = path[end] - path[start]
     turn = np.arctan2(-d[0], d[1])  # heading change from +y, counter-clockwise positive (+x is right)
-    if turn > np.radians(30):
+    if turn > TURN_RAD:
         return 0
-    if turn < -np.radians(30):
+    if turn < -TURN_RAD:
         return 2
     return 1
 

@@ -5,10 +5,15 @@ import numpy as np
 import pytest
 import torch
 
+from training import datagen
 from training.datagen import (
+    MANEUVERS,
+    PRESETS,
     SPLITS,
+    DatasetConfig,
     ManifestError,
     build_shard,
+    extract_instances,
     generate,
     layout_pools,
     load_manifest,
@@ -31,10 +36,102 @@ def tiny(tmp_path_factory):
 
 def test_small_preset_generates_exact_split_sizes(tiny):
     cfg, root, man = tiny
-    assert man["complete"]
+    assert man["complete"] and cfg.target_selection == "challenge"
     for s, n in zip(SPLITS, cfg.split_sizes, strict=True):
-        assert man["splits"][s]["instances"] == n
-        assert len(PredictionDataset(root, s, with_raster=False)) == n
+        sp = man["splits"][s]
+        assert sp["instances"] == n
+        ds = PredictionDataset(root, s, with_raster=False)
+        assert len(ds) == n
+        # the selection's record: candidates examined, of which `dropped` stood still; the maneuver mix
+        assert sp["candidates"] - sp["dropped"] == n and sp["dropped"] > 0, sp
+        assert sp["maneuver"] == dict(zip(MANEUVERS, np.bincount(ds.inst["maneuver"], minlength=4).tolist(),
+                                          strict=True))
+        # no instance stands over its whole window (history and future, 8 s): each leaves 1 m of its start
+        path = np.concatenate((ds.inst["hist"][:, :, :2], ds.inst["future"]), 1)
+        reach = np.hypot(*(path - path[:, :1]).transpose(2, 0, 1)).max(1)
+        assert reach.min() >= 1.0 - 1e-4
+
+
+def test_presets_keep_their_sizes_and_select_as_the_challenge():
+    assert preset_config("nuscenes").split_sizes == (32186, 8560, 9041, 9041)
+    assert preset_config("default").split_sizes == (8000, 2000, 2000, 2000)
+    assert preset_config("small").split_sizes == (400, 100, 100, 100)
+    for name in PRESETS:
+        cfg = preset_config(name)
+        assert cfg.target_selection == "challenge" and cfg.stationary_radius_m == 1.0, name
+        assert PRESETS[name]["target_selection"] == "challenge"  # explicit: a new default changes no preset
+    assert DatasetConfig().target_selection == "challenge"
+
+
+def test_selection_settings_are_checked():
+    with pytest.raises(ValueError, match="target_selection: 'moving' is not one of challenge, all"):
+        DatasetConfig(target_selection="moving")
+    with pytest.raises(ValueError, match="stationary_radius_m: must be a positive"):
+        DatasetConfig(stationary_radius_m=0.0)
+    with pytest.raises(ValueError, match="stationary_radius_m: applies to target_selection 'challenge' only"):
+        DatasetConfig(target_selection="all", stationary_radius_m=2.0)
+    with pytest.raises(ValueError, match="unknown config key.*'target_selction'"):
+        preset_config("small", target_selction="all")
+
+
+def _tracks(paths: list[np.ndarray], heading: float = 0.0) -> dict[str, np.ndarray]:
+    """Tracks of cars along the given world paths [n, 2] (all present at every sample)."""
+    pos = np.stack(paths, 1).astype(np.float64)  # [n, A, 2]
+    n, A = pos.shape[:2]
+    return {"pos": pos, "heading": np.full((n, A), heading, np.float32), "state": np.zeros((n, A, 3), np.float32),
+            "id": np.tile(np.arange(A, dtype=np.int32), (n, 1)), "cls": np.zeros((n, A), np.int8),
+            "length": np.full((n, A), 4.5, np.float32), "width": np.full((n, A), 1.8, np.float32)}
+
+
+def test_challenge_selection_drops_only_targets_standing_over_their_whole_window():
+    cfg = DatasetConfig()  # 2 s history + 6 s future at 2 Hz: one sample time in 17 samples
+    n = cfg.history_steps + cfg.future_steps + 1
+    t = np.arange(n) * 0.5  # s
+    k = cfg.history_steps  # t_pred = 2 s
+
+    def along_x(x0, y0, x):
+        return np.stack((x0 + x, np.full(n, y0)), 1)
+
+    stand = along_x(0.0, 0.0, np.zeros(n))
+    # waits 1 s past t_pred, then drives off at 1.5 m/s^2
+    go = along_x(5.0, 8.0, 0.75 * np.clip(t - (t[k] + 1.0), 0.0, None) ** 2)
+    # 6 m/s, brakes at 3 m/s^2 from t_pred: stands from 2 s later on
+    tb = np.clip(t - t[k], 0.0, 2.0)
+    stop = along_x(-12.0, -6.0, 6.0 * np.minimum(t, t[k]) + 6.0 * tb - 1.5 * tb ** 2)
+    # held in a queue: 0.9 m back and forth every sample, 14 m of "path" but never 1 m from its start
+    jitter = along_x(10.0, -3.0, np.where(np.arange(n) % 2 == 1, 0.9, 0.0))
+    creep = along_x(0.0, 4.0, np.linspace(0.0, 1.2, n))  # creeps 1.2 m: it moves
+    tr = _tracks([stand, go, stop, jitter, creep])
+    ins, n_cand = extract_instances(tr, cfg)
+    assert n_cand == 5
+    assert ins["slot"].tolist() == [1, 2, 4] and ins["candidate"].tolist() == [1, 2, 4]
+    assert (ins["k"] == k).all()
+    # the dropped ones are still neighbours: the target that drives off sees all four others
+    i = ins["slot"].tolist().index(1)
+    assert (ins["nb_cls"][i] >= 0).sum() == 4
+    everyone, n_all = extract_instances(tr, DatasetConfig(target_selection="all"))
+    assert n_all == 5 and everyone["slot"].tolist() == [0, 1, 2, 3, 4]
+    for key in ins:  # a selected instance is the same with either rule
+        np.testing.assert_array_equal(ins[key], everyone[key][[1, 2, 4]], err_msg=key)
+    wide, _ = extract_instances(tr, DatasetConfig(stationary_radius_m=1.5))  # the creeper stays inside 1.5 m
+    assert wide["slot"].tolist() == [1, 2]
+
+
+def test_selection_keeps_tracks_and_selects_the_moving_candidates_of_the_same_episodes(tiny):
+    cfg, _, _ = tiny
+    ch = build_shard(cfg, "train", 0)
+    al = build_shard(cfg.replace(target_selection="all"), "train", 0)
+    for key in al:
+        if key.startswith(("trk_", "ep_")):  # the same episodes, tracks and signals (so the same rasters)
+            np.testing.assert_array_equal(ch[key], al[key], err_msg=key)
+    assert int(al["ep_candidates"].sum()) == len(al["inst_k"])  # 'all' keeps every candidate
+    path = np.concatenate((al["inst_hist"][:, :, :2], al["inst_future"]), 1)
+    reach = np.hypot(*(path - path[:, :1]).transpose(2, 0, 1)).max(1)
+    moving = np.flatnonzero(reach >= 1.0)
+    assert 0 < len(moving) < len(reach)
+    np.testing.assert_array_equal(ch["inst_candidate"], al["inst_candidate"][moving])
+    for key in ("k", "slot", "future", "nb_hist", "maneuver"):
+        np.testing.assert_array_equal(ch[f"inst_{key}"], al[f"inst_{key}"][moving], err_msg=key)
 
 
 def _turn(s_m: np.ndarray, radius: float, angle: float, side: float) -> np.ndarray:
@@ -177,12 +274,62 @@ def test_bad_inputs_name_the_thing_at_fault(tiny, tmp_path):
     m = json.loads((bad / "manifest.json").read_text())
     m["schema_version"] = 99
     (bad / "manifest.json").write_text(json.dumps(m))
-    with pytest.raises(ManifestError, match="schema version 99"):
+    with pytest.raises(ManifestError, match="schema version 99, this code reads 2; regenerate"):
         load_manifest(bad)
     with pytest.raises(ManifestError, match="holds another dataset"):
         generate(preset_config("small", **{**TINY, "seed": 5}), root, workers=1, progress=False)
     with pytest.raises(ValueError, match="unknown preset"):
         preset_config("huge")
+
+
+def test_a_dataset_of_the_old_schema_is_refused_naming_the_change(tiny, tmp_path):
+    _, root, _ = tiny
+    old = tmp_path / "old"
+    old.mkdir()
+    m = json.loads((root / "manifest.json").read_text())
+    m["schema_version"] = 1  # as written before target selection: no candidates or dropped counts
+    for sp in m["splits"].values():
+        for key in ("candidates", "dropped", "maneuver"):
+            del sp[key]
+    (old / "manifest.json").write_text(json.dumps(m))
+    msg = r"schema version 1, this code reads 2 \(version 2: targets are selected by DatasetConfig.target_selection"
+    with pytest.raises(ManifestError, match=msg):
+        PredictionDataset(old, "train")
+    with pytest.raises(ManifestError, match=msg):
+        generate(preset_config("small", **TINY), old, workers=1, progress=False)
+    from training.cli import main
+
+    assert main(["dataset", "stats", str(old)]) == 2
+
+
+def test_a_selection_that_keeps_nothing_is_an_error_not_an_endless_run(tmp_path, monkeypatch):
+    monkeypatch.setattr(datagen, "NO_YIELD_SHARDS", 2)
+    cfg = preset_config("small", **{**TINY, "split_sizes": (10, 0, 0, 0), "stationary_radius_m": 500.0})
+    with pytest.raises(ValueError, match=r"split 'train': 2 shards gave no instance \(\d+ candidates; "
+                       r"target_selection 'challenge', stationary_radius_m 500"):
+        generate(cfg, tmp_path / "none", workers=1, progress=False)
+
+
+def test_report_shows_the_selection_and_maneuver_mix_per_split(tiny):
+    from training.evaluate import KS, OFFROAD_K, TABLE1_METRICS, _markdown, _report
+
+    _, root, man = tiny
+    ds = PredictionDataset(root, "test", with_raster=False)
+    n = len(ds)
+    per = {"cv": {m: np.ones(n) for m in TABLE1_METRICS if m != "offroad_rate"}
+           | {f"offroad_{k}": np.zeros(n) for k in (*KS, OFFROAD_K)}}
+    rep = _report(ds, "test", n, ["cv"], per, ds.inst["maneuver"])
+    for s in SPLITS:
+        sp = man["splits"][s]
+        assert rep["splits"][s] == {"rule": "challenge", "stationary_radius_m": 1.0, "instances": sp["instances"],
+                                    "candidates": sp["candidates"], "dropped": sp["dropped"],
+                                    "maneuver": sp["maneuver"]}
+    md = _markdown(rep)
+    assert "stays within 1 m of its start over its whole history and future is dropped" in md
+    sp = man["splits"]["val"]
+    mix = " | ".join(f"{sp['maneuver'][m]} ({sp['maneuver'][m] / sp['instances']:.0%})" for m in MANEUVERS)
+    assert (f"| val | challenge | {sp['instances']} | {sp['candidates']} | {sp['dropped']} "
+            f"({sp['dropped'] / sp['candidates']:.0%}) | {mix} |") in md
 
 
 def test_interrupted_generation_resumes_to_the_same_result(tmp_path):
@@ -224,6 +371,11 @@ def test_cli_generate_and_stats(tiny, tmp_path, capsys):
     out = capsys.readouterr().out
     stats = json.loads(out.strip().splitlines()[-1])
     assert stats["train"]["instances"] == 120 and sum(stats["val"]["maneuver"].values()) == 40
+    sel = stats["train"]["selection"]
+    assert sel["rule"] == "challenge" and sel["candidates"] - sel["dropped"] == 120 and sel["dropped"] > 0
+    assert out.startswith("target selection: challenge (as the nuScenes prediction challenge")
+    assert (f"selection challenge: {sel['candidates']} candidates, {sel['dropped']} dropped "
+            f"({sel['dropped'] / sel['candidates']:.0%})") in out
     assert fig.stat().st_size > 1000
     assert main(["generate", "--preset", "nuscenes", "--out", str(root), "--quiet"]) == 2
     assert "holds another dataset" in capsys.readouterr().err

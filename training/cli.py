@@ -62,18 +62,25 @@ def _generate(args: argparse.Namespace) -> int:
     man = generate(cfg, args.out, workers=args.workers, progress=not args.quiet)
     counts = {s: man["splits"][s]["instances"] for s in man["splits"]}
     print(f"wrote {args.out}: {counts}")
+    if man.get("complete"):
+        dropped = {s: man["splits"][s]["dropped"] for s in man["splits"]}
+        print(f"target selection {cfg.target_selection!r} dropped {dropped} candidates")
     return 0
 
 
 def _dataset_stats(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from .stats import dataset_stats, write_figure
+    from .stats import dataset_stats, describe_rule, write_figure
 
     st = dataset_stats(args.dir)
+    print(f"target selection: {describe_rule(next(iter(st.values()))['selection'])}")
     for s, v in st.items():
+        sel = v["selection"]
         print(f"{s:12s} {v['instances']:7d} instances, {v['layouts']} layouts; maneuvers {v['maneuver']}; "
               f"classes {v['class']}")
+        print(f"{'':12s} selection {sel['rule']}: {sel['candidates']} candidates, {sel['dropped']} dropped "
+              f"({sel['dropped'] / max(sel['candidates'], 1):.0%})")
         print(f"{'':12s} speed m/s p5/p50/p95 {[round(x, 2) for x in v['speed_mps']['p5_p50_p95']]}; "
               f"curvature 1/m p5/p50/p95 {[round(x, 4) for x in v['curvature_per_m']['p5_p50_p95']]}")
     fig = Path(args.figure) if args.figure else Path(args.dir) / "stats.png"
@@ -85,7 +92,10 @@ def _dataset_stats(args: argparse.Namespace) -> int:
 
 
 def _parse_sets(pairs: list[str] | None) -> dict:
-    """``--set key=value`` pairs (value parsed as JSON, else a string); dotted keys nest."""
+    """``--set key=value`` pairs (value parsed as JSON, else a string); dotted keys nest, and a JSON
+    object merges with what earlier pairs set under the same key (as all overrides merge)."""
+    from .train import _deep_merge
+
     out: dict = {}
     for pair in pairs or []:
         key, sep, raw = pair.partition("=")
@@ -97,10 +107,16 @@ def _parse_sets(pairs: list[str] | None) -> dict:
             val = raw
         d = out
         *parents, leaf = key.split(".")
+        if not all(parents) or not leaf:
+            raise ValueError(f"--set {pair!r}: the key {key!r} has an empty part")
         for p in parents:
             d = d.setdefault(p, {})
             if not isinstance(d, dict):
                 raise ValueError(f"--set {pair!r}: {p!r} is set twice, as a value and as a group")
+        if isinstance(d.get(leaf), dict):
+            if not isinstance(val, dict):
+                raise ValueError(f"--set {pair!r}: {leaf!r} is set twice, as a group and as a value")
+            val = _deep_merge(d[leaf], val)
         d[leaf] = val
     return out
 
@@ -166,7 +182,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--model", required=True, help="mtp, multipath or covernet")
     t.add_argument("--config", default="default", help="training preset (default, tiny, paper) or a JSON file")
     t.add_argument("--set", action="append", metavar="KEY=VALUE",
-                   help="override a TrainConfig field (JSON value; dotted keys nest: model.modes=8)")
+                   help="override a TrainConfig field (JSON value; dotted keys nest: model.modes=8; a nested "
+                   "setting merges into the preset's, e.g. --config paper --set raster.fade_history=false)")
     t.add_argument("--out", help="run folder (default: runs/MODEL)")
     t.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N or auto")
     t.add_argument("--resume", nargs="?", const=True, metavar="CHECKPOINT",

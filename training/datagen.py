@@ -3,8 +3,13 @@ crash-safe shards and the manifest.
 
 Layout of a dataset folder::
 
-    DIR/manifest.json              config, seeds, schema version, per split: shards, counts, hashes
+    DIR/manifest.json              config, seeds, schema version, per split: shards, counts, hashes,
+                                   the target selection's candidates and dropped targets, maneuver mix
     DIR/<split>/shard-00000.npz    episodes (tracks at 2 Hz, layout, signals) and their instances
+
+Instances are selected as the nuScenes prediction challenge selects them unless the config says
+otherwise (``DatasetConfig.target_selection``): a target standing over its whole window is dropped,
+and generation runs as many episodes as the requested counts need.
 
 Each shard holds whole episodes, so no episode feeds two splits. A shard is written under a
 temporary name and renamed; the manifest is rewritten atomically after every finished shard, so an
@@ -31,13 +36,21 @@ from envs.geometry import world_to_target
 from envs.layout import sample_layout
 from envs.world import World
 
-__all__ = ["DatasetConfig", "PRESETS", "SPLITS", "SCHEMA_VERSION", "generate", "load_manifest",
+__all__ = ["DatasetConfig", "PRESETS", "SPLITS", "SCHEMA_VERSION", "TARGET_SELECTIONS", "generate", "load_manifest",
            "ManifestError", "rollout_episode", "extract_instances", "maneuver_label"]
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
+#: what each schema version changed (named when an older dataset folder is refused)
+SCHEMA_CHANGES = {
+    2: "targets are selected by DatasetConfig.target_selection (the nuScenes challenge drops targets that stand "
+       "over their whole window), the manifest records candidates and dropped targets per split, and maneuver "
+       "labels come from the motion up to the last moving sample",
+}
 SPLITS = ("train", "val", "test", "test_unseen")
 #: maneuver labels of an instance (from its ground-truth future)
 MANEUVERS = ("left", "straight", "right", "stopped")
+#: which agents with a full history and future become instances (``DatasetConfig.target_selection``)
+TARGET_SELECTIONS = ("challenge", "all")
 
 
 @dataclass(frozen=True)
@@ -59,6 +72,16 @@ class DatasetConfig(ConfigBase):
     max_neighbours: int = 24
     include_pedestrians: bool = False
     """Pedestrians are targets too (they are always neighbours)."""
+    target_selection: str = "challenge"
+    """Which candidates (agents with a full history and future at a sample time) become instances.
+    ``challenge``: as the nuScenes prediction challenge, drop a target that stands over its whole
+    window (history and future, ``history_s + future_s``): one whose every sampled position lies within
+    ``stationary_radius_m`` of its position at the window's start. Distance from the start, not path
+    length, so the jitter of a vehicle held in a queue never adds up to motion; a vehicle that waits
+    and then drives off, or brakes to a stop, leaves the radius and stays. ``all``: every candidate.
+    Dropped targets still appear as neighbours and in the rasters."""
+    stationary_radius_m: float = 1.0
+    """m: the radius of ``challenge`` (only with that selection)."""
     world: WorldConfig = field(default_factory=lambda: WorldConfig(traffic=TrafficConfig(warmup_s=30.0)))
     seed: int = 0
 
@@ -90,6 +113,12 @@ class DatasetConfig(ConfigBase):
             _fail(cn, "episode_s", "is too short to hold one history and one future")
         if not isinstance(self.include_pedestrians, bool):
             _fail(cn, "include_pedestrians", f"must be a bool, got {self.include_pedestrians!r}")
+        if self.target_selection not in TARGET_SELECTIONS:
+            _fail(cn, "target_selection", f"{self.target_selection!r} is not one of {', '.join(TARGET_SELECTIONS)}")
+        self._positive("stationary_radius_m")
+        if self.target_selection != "challenge" and self.stationary_radius_m != 1.0:
+            _fail(cn, "stationary_radius_m", f"applies to target_selection 'challenge' only "
+                  f"(target_selection is {self.target_selection!r})")
 
     @property
     def history_steps(self) -> int:
@@ -102,12 +131,15 @@ class DatasetConfig(ConfigBase):
 
 DatasetConfig._nested = {"world": WorldConfig}
 
-#: presets: the nuscenes one has the official prediction-challenge split sizes
+#: presets: the nuscenes one has the official prediction-challenge split sizes; all select their
+#: targets by the challenge's rule (``target_selection`` "challenge", the DatasetConfig default)
 PRESETS: dict[str, dict[str, Any]] = {
-    "small": {"split_sizes": (400, 100, 100, 100), "seen_layouts": 3, "unseen_layouts": 2, "episodes_per_shard": 2},
-    "default": {"split_sizes": (8000, 2000, 2000, 2000), "seen_layouts": 16, "unseen_layouts": 4},
+    "small": {"split_sizes": (400, 100, 100, 100), "seen_layouts": 3, "unseen_layouts": 2, "episodes_per_shard": 2,
+              "target_selection": "challenge"},
+    "default": {"split_sizes": (8000, 2000, 2000, 2000), "seen_layouts": 16, "unseen_layouts": 4,
+                "target_selection": "challenge"},
     "nuscenes": {"split_sizes": (32186, 8560, 9041, 9041), "seen_layouts": 48, "unseen_layouts": 8,
-                 "episodes_per_shard": 8},
+                 "episodes_per_shard": 8, "target_selection": "challenge"},
 }
 
 
@@ -170,25 +202,43 @@ def rollout_episode(world_cfg: WorldConfig, layout: LayoutConfig, seed: int, epi
     return out
 
 
-def extract_instances(tracks: dict[str, np.ndarray], cfg: DatasetConfig) -> dict[str, np.ndarray]:
-    """Every agent with a full history and future at a sample time is a target (see module doc)."""
+def extract_instances(tracks: dict[str, np.ndarray], cfg: DatasetConfig) -> tuple[dict[str, np.ndarray], int]:
+    """The instances of one episode and its number of candidates.
+
+    A candidate is an agent (a vehicle; a pedestrian too with ``include_pedestrians``) with a full
+    history and future at a sample time; ``cfg.target_selection`` decides which candidates become
+    instances (see :class:`DatasetConfig`). Every agent in the interaction space is a neighbour,
+    selected or not. Instance arrays are ordered by (sample, slot); ``candidate`` is each instance's
+    index among the episode's candidates in that order.
+    """
     H, F, Nmax = cfg.history_steps, cfg.future_steps, cfg.max_neighbours
     rc = cfg.world.raster
     ids, pos = tracks["id"], tracks["pos"]
     n, A = ids.shape
+    challenge = cfg.target_selection == "challenge"
+    r2 = cfg.stationary_radius_m ** 2
+    n_cand = 0
     rows: dict[str, list] = {k: [] for k in ("k", "slot", "hist", "future", "nb_hist", "nb_mask", "nb_cls",
-                                              "origin", "heading", "maneuver", "cls", "agent_id")}
+                                              "origin", "heading", "maneuver", "cls", "agent_id", "candidate")}
     for k in range(H, n - F):
         win = ids[k - H : k + F + 1]
         full = (win == ids[k][None, :]).all(0) & (ids[k] >= 0)
         if not cfg.include_pedestrians:
             full &= tracks["cls"][k] != PEDESTRIAN
-        targets = np.flatnonzero(full)
+        cand = np.flatnonzero(full)
+        cand_index = n_cand + np.arange(len(cand))
+        n_cand += len(cand)
+        if challenge and len(cand):
+            w = pos[k - H : k + F + 1, cand]  # [H+1+F, n, 2]: the whole window of each candidate
+            d = w - w[:1]
+            moving = (d[..., 0] ** 2 + d[..., 1] ** 2).max(0) >= r2
+            cand, cand_index = cand[moving], cand_index[moving]
+        targets = cand
         if len(targets) == 0:
             continue
         valid_h = ids[k - H : k + 1] == ids[k][None, :]  # [H+1, A]: same agent in the slot
         valid_h &= (ids[k] >= 0)[None, :]
-        for a in targets:
+        for a, ci in zip(targets, cand_index, strict=True):
             o, h = pos[k, a], float(tracks["heading"][k, a])
             xy = world_to_target(pos[k - H : k + F + 1], o, h)  # [H+1+F, A, 2]
             cur = xy[H]
@@ -218,13 +268,15 @@ def extract_instances(tracks: dict[str, np.ndarray], cfg: DatasetConfig) -> dict
             rows["maneuver"].append(maneuver_label(fut))
             rows["cls"].append(tracks["cls"][k, a])
             rows["agent_id"].append(ids[k, a])
+            rows["candidate"].append(ci)
     dtypes = {"k": np.int32, "slot": np.int32, "hist": np.float32, "future": np.float32, "nb_hist": np.float32,
               "nb_mask": bool, "nb_cls": np.int8, "origin": np.float64, "heading": np.float64,
-              "maneuver": np.int8, "cls": np.int8, "agent_id": np.int32}
+              "maneuver": np.int8, "cls": np.int8, "agent_id": np.int32, "candidate": np.int32}
     shapes = {"hist": (H + 1, 5), "future": (F, 2), "nb_hist": (Nmax, H + 1, 5), "nb_mask": (Nmax, H + 1),
               "nb_cls": (Nmax,), "origin": (2,)}
-    return {key: (np.asarray(v, dtypes[key]) if v else np.zeros((0, *shapes.get(key, ())), dtypes[key]))
-            for key, v in rows.items()}
+    out = {key: (np.asarray(v, dtypes[key]) if v else np.zeros((0, *shapes.get(key, ())), dtypes[key]))
+           for key, v in rows.items()}
+    return out, n_cand
 
 
 #: m: a future that never leaves this radius of the origin is "stopped"
@@ -297,19 +349,21 @@ def build_shard(cfg: DatasetConfig, split: str, shard: int) -> dict[str, np.ndar
     seen, unseen = layout_pools(cfg)
     pool = unseen if split == "test_unseen" else seen
     eps, inst_parts, track_parts, layouts = [], [], [], []
-    offset = 0
+    offset = cand_offset = 0
     for j in range(cfg.episodes_per_shard):
         e = shard * cfg.episodes_per_shard + j
         seed = episode_seed(cfg, split, e)
         layout = pool[int(np.random.default_rng(seed).integers(len(pool)))]
         tr = rollout_episode(cfg.world, layout, seed, cfg.episode_s)
-        ins = extract_instances(tr, cfg)
+        ins, n_cand = extract_instances(tr, cfg)
         ins["episode"] = np.full(len(ins["k"]), j, np.int32)
         ins["k"] = ins["k"] + offset  # index into the shard's concatenated track samples
+        ins["candidate"] = ins["candidate"] + cand_offset  # index among the shard's candidates
         offset += tr["id"].shape[0]
+        cand_offset += n_cand
         track_parts.append(tr)
         inst_parts.append(ins)
-        eps.append((e, seed, tr["id"].shape[0]))
+        eps.append((e, seed, tr["id"].shape[0], n_cand))
         layouts.append(json.dumps(layout.to_dict()))
     arrays: dict[str, np.ndarray] = {}
     K = max(t["vsig"].shape[1] for t in track_parts)
@@ -320,9 +374,10 @@ def build_shard(cfg: DatasetConfig, split: str, shard: int) -> dict[str, np.ndar
         arrays[f"trk_{key}"] = np.concatenate(parts)
     for key in inst_parts[0]:
         arrays[f"inst_{key}"] = np.concatenate([p[key] for p in inst_parts])
-    arrays["ep_index"] = np.array([e for e, _, _ in eps], np.int64)
-    arrays["ep_seed"] = np.array([s for _, s, _ in eps], np.int64)
-    arrays["ep_samples"] = np.array([n for _, _, n in eps], np.int64)
+    arrays["ep_index"] = np.array([ep[0] for ep in eps], np.int64)
+    arrays["ep_seed"] = np.array([ep[1] for ep in eps], np.int64)
+    arrays["ep_samples"] = np.array([ep[2] for ep in eps], np.int64)
+    arrays["ep_candidates"] = np.array([ep[3] for ep in eps], np.int64)
     arrays["ep_layout"] = np.array(layouts)
     arrays["schema_version"] = np.array(SCHEMA_VERSION)
     return arrays
@@ -335,12 +390,13 @@ def write_shard(path: Path, arrays: dict[str, np.ndarray]) -> str:
     return _sha256(path)
 
 
-def _shard_job(args) -> tuple[str, int, int, str]:
+def _shard_job(args) -> tuple[str, int, int, int, str]:
     cfg_dict, root, split, shard = args
     cfg = DatasetConfig.from_dict(cfg_dict)
     arrays = build_shard(cfg, split, shard)
     path = Path(root) / split / f"shard-{shard:05d}.npz"
-    return split, shard, int(len(arrays["inst_k"])), write_shard(path, arrays)
+    n_cand = int(arrays["ep_candidates"].sum())
+    return split, shard, int(len(arrays["inst_k"])), n_cand, write_shard(path, arrays)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -361,8 +417,13 @@ def load_manifest(root: str | os.PathLike) -> dict[str, Any]:
         man = json.loads(path.read_text())
     except json.JSONDecodeError as e:
         raise ManifestError(f"{path}: not valid JSON ({e})") from e
-    if man.get("schema_version") != SCHEMA_VERSION:
-        raise ManifestError(f"{path}: schema version {man.get('schema_version')!r}, this code reads {SCHEMA_VERSION}")
+    version = man.get("schema_version")
+    if version != SCHEMA_VERSION:
+        changes = "; ".join(f"version {v}: {c}" for v, c in sorted(SCHEMA_CHANGES.items())
+                            if not isinstance(version, int) or version < v)
+        raise ManifestError(f"{path}: schema version {version!r}, this code reads {SCHEMA_VERSION}"
+                            + (f" ({changes})" if changes else "")
+                            + "; regenerate the dataset with `jam generate` into a new folder")
     return man
 
 
@@ -427,12 +488,13 @@ def generate(cfg: DatasetConfig, root: str | os.PathLike, workers: int | None = 
                 results = pool.map(_shard_job, args)
             else:
                 results = [_shard_job(a) for a in args]
-            for split, shard, n_inst, sha in results:
+            for split, shard, n_inst, n_cand, sha in results:
                 man["splits"][split]["shards"][str(shard)] = {"file": f"shard-{shard:05d}.npz", "instances": n_inst,
-                                                             "sha256": sha}
+                                                             "candidates": n_cand, "sha256": sha}
                 done_new += 1
             _write_manifest(root, man)
             show()
+            _check_yield(man, cfg)
     finally:
         if pool is not None:
             pool.close()
@@ -441,6 +503,23 @@ def generate(cfg: DatasetConfig, root: str | os.PathLike, workers: int | None = 
     if all(_have(man, s) >= man["splits"][s]["target"] for s in SPLITS):
         _finalize(root, man)
     return man
+
+
+#: finished shards of a split that may yield no instance at all before generation gives up
+NO_YIELD_SHARDS = 16
+
+
+def _check_yield(man: dict, cfg: DatasetConfig) -> None:
+    """Refuse to generate forever: a split that still wants instances after ``NO_YIELD_SHARDS`` shards
+    without one is an error naming the settings that decide what becomes an instance."""
+    for s in SPLITS:
+        sp = man["splits"][s]
+        if sp["target"] > 0 and len(sp["shards"]) >= NO_YIELD_SHARDS and _have(man, s) == 0:
+            cand = sum(sh["candidates"] for sh in sp["shards"].values())
+            raise ValueError(f"split {s!r}: {len(sp['shards'])} shards gave no instance ({cand} candidates; "
+                             f"target_selection {cfg.target_selection!r}, stationary_radius_m "
+                             f"{cfg.stationary_radius_m:g}, episode_s {cfg.episode_s:g}, include_pedestrians "
+                             f"{cfg.include_pedestrians}): these settings select nothing")
 
 
 def _have(man: dict, split: str) -> int:
@@ -481,15 +560,22 @@ def _next_jobs(man: dict, workers: int) -> list[tuple[str, int]]:
 
 
 def _finalize(root: Path, man: dict) -> None:
-    """Record how many instances of each shard the split uses; drop shards past the target."""
+    """Record how many instances of each shard the split uses; drop shards past the target. Per split,
+    record the selection: ``candidates`` (examined in order until the target was reached: every
+    candidate of a wholly used shard, those up to the last used instance of a partly used one),
+    ``dropped`` (candidates that did not become instances) and the ``maneuver`` mix of the instances."""
     for s in SPLITS:
         sp = man["splits"][s]
-        target, have, i = sp["target"], 0, 0
+        target, have, i, cand = sp["target"], 0, 0, 0
+        mix = np.zeros(len(MANEUVERS), np.int64)
         keep = {}
         while have < target:
             sh = sp["shards"][str(i)]
             use = min(sh["instances"], target - have)
             keep[str(i)] = {**sh, "used": use}
+            with np.load(root / s / sh["file"], allow_pickle=False) as z:
+                mix += np.bincount(z["inst_maneuver"][:use], minlength=len(MANEUVERS))
+                cand += sh["candidates"] if use == sh["instances"] else int(z["inst_candidate"][use - 1]) + 1
             have += use
             i += 1
         for key, sh in sp["shards"].items():
@@ -497,5 +583,8 @@ def _finalize(root: Path, man: dict) -> None:
                 (root / s / sh["file"]).unlink(missing_ok=True)
         sp["shards"] = keep
         sp["instances"] = have
+        sp["candidates"] = cand
+        sp["dropped"] = cand - have
+        sp["maneuver"] = dict(zip(MANEUVERS, mix.tolist(), strict=True))
     man["complete"] = True
     _write_manifest(root, man)

@@ -222,10 +222,16 @@ def _report(ds: PredictionDataset, split: str, n: int, names: list[str], per: di
             if sel.any():
                 by_man[name][man] = {m: float(per[name][m][sel].mean())
                                      for m in ("minADE_5", "minFDE_5", "missrate_5_2")}
+    from .stats import selection
+
     counts = {s: ds.manifest["splits"][s]["instances"] for s in SPLITS}
+    # per split: the target selection (rule, candidates, dropped) and the maneuver mix, from the manifest
+    splits = {s: {**selection(ds.manifest, s), "instances": counts[s], "maneuver": ds.manifest["splits"][s]["maneuver"]}
+              for s in SPLITS}
     mix = {man: int((maneuver == j).sum()) for j, man in enumerate(MANEUVERS)}
     return {"split": split, "instances": n, "dataset": str(ds.root), "preset": ds.manifest["config"].get("preset"),
-            "split_counts": counts, "maneuver_mix": mix, "table1": table, "curves": curves, "by_maneuver": by_man}
+            "split_counts": counts, "splits": splits, "maneuver_mix": mix, "table1": table, "curves": curves,
+            "by_maneuver": by_man}
 
 
 def _markdown(rep: dict) -> str:
@@ -236,10 +242,20 @@ def _markdown(rep: dict) -> str:
         cells = [f"**{v[m]:.2f}**" if v[m] == best[m] and len(rep["table1"]) > 1 else f"{v[m]:.2f}"
                  for m in TABLE1_METRICS]
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
-    lines += ["", f"Off-road rate over the {OFFROAD_K} most likely modes (all modes of a model with fewer). "
-              "Best value per column in bold.", "",
-              "## Data", "", "| split | instances |", "|---|---:|"]
-    lines += [f"| {s} | {c} |" for s, c in rep["split_counts"].items()]
+    from .stats import describe_rule
+
+    sp = rep["splits"]
+    over = ("every mode" if OFFROAD_K == "all"
+            else f"the {OFFROAD_K} most likely modes (all modes of a model with fewer)")
+    lines += ["", f"Off-road rate over {over}. Best value per column in bold.", "",
+              "## Data", "", f"Targets: {describe_rule(next(iter(sp.values())))}.", "",
+              "| split | selection | instances | candidates | dropped | " + " | ".join(MANEUVERS) + " |",
+              "|---|---|" + "---:|" * (3 + len(MANEUVERS))]
+    for s, v in sp.items():
+        n_s = max(v["instances"], 1)
+        lines.append(f"| {s} | {v['rule']} | {v['instances']} | {v['candidates']} | {v['dropped']} "
+                     f"({v['dropped'] / max(v['candidates'], 1):.0%}) | "
+                     + " | ".join(f"{v['maneuver'][m]} ({v['maneuver'][m] / n_s:.0%})" for m in MANEUVERS) + " |")
     lines += ["", f"Maneuver mix of the evaluated {rep['split']} instances: "
               + ", ".join(f"{k} {v} ({v / max(rep['instances'], 1):.0%})" for k, v in rep["maneuver_mix"].items()),
               "", "## By maneuver (minADE_5 / minFDE_5 / MissRate_5,2)", "",

@@ -1,5 +1,6 @@
-"""`jam dataset stats`: counts by split, maneuver and class, speed and curvature distributions, and
-a figure of them (drawn with OpenCV, so no plotting library is needed)."""
+"""`jam dataset stats`: counts by split, maneuver and class, the target selection (its rule, the
+candidates it examined and dropped), speed and curvature distributions, and a figure of them (drawn
+with OpenCV, so no plotting library is needed)."""
 
 from __future__ import annotations
 
@@ -13,6 +14,24 @@ from .datagen import MANEUVERS, SPLITS
 from .dataset import PredictionDataset
 
 CLASS_NAMES = ("car", "van", "truck", "pedestrian")
+
+
+def selection(manifest: dict[str, Any], split: str) -> dict[str, Any]:
+    """The target selection of one split, from its manifest: ``rule`` (``target_selection``), its
+    ``stationary_radius_m`` (None for ``all``), ``candidates`` examined, ``dropped`` of them."""
+    cfg, sp = manifest["config"], manifest["splits"][split]
+    rule = cfg["target_selection"]
+    return {"rule": rule, "stationary_radius_m": cfg["stationary_radius_m"] if rule == "challenge" else None,
+            "candidates": sp["candidates"], "dropped": sp["dropped"]}
+
+
+def describe_rule(sel: dict[str, Any]) -> str:
+    """One line on a selection rule, for reports."""
+    if sel["rule"] == "challenge":
+        r = sel["stationary_radius_m"]
+        return (f"challenge (as the nuScenes prediction challenge: a target that stays within {r:g} m of its start "
+                "over its whole history and future is dropped)")
+    return f"{sel['rule']} (every agent with a full history and future)"
 
 
 def dataset_stats(root: str | os.PathLike) -> dict[str, Any]:
@@ -32,6 +51,7 @@ def dataset_stats(root: str | os.PathLike) -> dict[str, Any]:
         out[s] = {
             "instances": len(ds),
             "layouts": len(set(ds.layouts)),
+            "selection": selection(ds.manifest, s),
             "maneuver": dict(zip(MANEUVERS, np.bincount(I["maneuver"], minlength=4).tolist(), strict=True)),
             "class": dict(zip(CLASS_NAMES, np.bincount(I["cls"], minlength=4).tolist(), strict=True)),
             "speed_mps": _hist(speed, 0.0, 16.0, 16),

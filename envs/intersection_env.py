@@ -114,6 +114,31 @@ def check_render_mode(render_mode: str | None, metadata: dict) -> str | None:
     return render_mode
 
 
+def render_fps(policy_hz: float) -> int | float:
+    """Frames per second of rendering: one frame per action, an int when whole (as
+    ``gymnasium.utils.play`` requires)."""
+    return int(policy_hz) if float(policy_hz).is_integer() else float(policy_hz)
+
+
+def human_window(render_mode: str | None, title: str):
+    """The window of ``render_mode="human"`` (None for other modes); raises a clear error at once
+    when pygame-ce is missing or there is no display."""
+    if render_mode != "human":
+        return None
+    from .render import HumanWindow
+
+    return HumanWindow(title)
+
+
+def show_frame(env, frame: np.ndarray) -> np.ndarray | None:
+    """What ``env.render()`` returns for ``frame``: the frame itself, or None once it is drawn in
+    the human window at ``env.metadata["render_fps"]``."""
+    if env.render_mode == "human":
+        env._window.show(frame, env.metadata["render_fps"])
+        return None
+    return frame
+
+
 def fresh_world(world: World | None, cfg: WorldConfig, seed: int) -> World:
     """``world`` reset with ``seed``, or a new world if there is none yet."""
     if world is None:
@@ -276,15 +301,23 @@ class IntersectionEnv(gym.Env):
     **Arguments**: every field of :class:`IntersectionConfig`, as keywords (``world`` as a dict of
     :class:`envs.config.WorldConfig` fields); unknown keys raise ``ValueError``.
 
+    **Rendering** (never changes observations): ``render_mode="rgb_array"``: ``render()`` returns
+    a top-down frame [H, W, 3] uint8 of the whole junction; ``"human"``: the same frames in a
+    pygame window, drawn by every ``reset`` and ``step`` at ``metadata["render_fps"]`` (=
+    ``policy_hz``, real time); needs ``pip install -e ".[human]"`` (pygame-ce) and a display
+    (``DISPLAY``/``WAYLAND_DISPLAY``, or ``SDL_VIDEODRIVER=dummy`` headless), else the constructor
+    raises an error naming what is missing.
+
     **Version history**: v0: initial release.
     """
 
-    metadata = {"render_modes": ["rgb_array"], "render_fps": 2}
+    metadata = {"render_modes": ["rgb_array", "human"], "render_fps": 2}
 
     def __init__(self, render_mode: str | None = None, **config: Any):
         self.config = cfg = IntersectionConfig.from_dict(config)
         self.render_mode = check_render_mode(render_mode, self.metadata)
-        self.metadata = {**self.metadata, "render_fps": cfg.policy_hz}
+        self.metadata = {**self.metadata, "render_fps": render_fps(cfg.policy_hz)}
+        self._window = human_window(self.render_mode, "jam/Intersection-v0")
         self.action_space = action_space(cfg)
         self.observation_space = observation_space(cfg.world, cfg.max_agents, cfg.observe_raster)
         self.world: World | None = None
@@ -307,6 +340,8 @@ class IntersectionEnv(gym.Env):
         self._finished = False
         self._elapsed = 0.0
         obs = self._observe()
+        if self.render_mode == "human":
+            self.render()
         return obs, self._learner.reset_info()
 
     def step(self, action):
@@ -322,20 +357,26 @@ class IntersectionEnv(gym.Env):
         obs = self._observe()
         if terminated or truncated:
             self._finished = True
+        if self.render_mode == "human":
+            self.render()
         return obs, reward, terminated, truncated, info
 
     def _observe(self) -> dict[str, np.ndarray]:
         return build_observation(self.world, self._learner.slot, self.config.max_agents, self.config.observe_raster)
 
     def render(self):
-        if self.render_mode != "rgb_array" or self.world is None:
+        """"rgb_array": the frame [H, W, 3] uint8; "human": draws it in the window (also done by
+        every reset and step) and returns None; no render_mode: None."""
+        if self.render_mode is None or self.world is None:
             return None
         if self._renderer is None:
             from .render import FrameRenderer
 
             self._renderer = FrameRenderer(self.world)
         slot = self._learner.slot if self.world.active[self._learner.slot] else None
-        return self._renderer.render(highlight=slot, route_of=slot)
+        return show_frame(self, self._renderer.render(highlight=slot, route_of=slot))
 
     def close(self) -> None:
         self._renderer = None
+        if self._window is not None:
+            self._window.close()

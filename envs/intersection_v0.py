@@ -8,7 +8,9 @@ version through ``parallel_to_aec``.
 Each agent ``vehicle_<i>`` observes, acts and is rewarded exactly as the ego of
 :class:`envs.intersection_env.IntersectionEnv` (same spaces, reward terms and termination rules);
 an agent whose episode terminated leaves the world and ``agents``. All are truncated together after
-``max_episode_s``. Arguments: the fields of :class:`MultiIntersectionConfig`.
+``max_episode_s``. Arguments: the fields of :class:`MultiIntersectionConfig`, and ``render_mode``
+("rgb_array" or "human", as in the Gymnasium env; frames show the whole junction, no agent
+highlighted).
 """
 
 from __future__ import annotations
@@ -28,6 +30,9 @@ from .intersection_env import (
     align_to_sample,
     check_render_mode,
     fresh_world,
+    human_window,
+    render_fps,
+    show_frame,
 )
 from .observations import build_observation, observation_space
 from .world import World
@@ -47,13 +52,14 @@ class MultiIntersectionConfig(IntersectionConfig):
 
 
 class raw_env(ParallelEnv):  # noqa: N801  (PettingZoo's module convention)
-    metadata = {"name": "jam/intersection-v0", "render_modes": ["rgb_array"], "render_fps": 2,
+    metadata = {"name": "jam/intersection-v0", "render_modes": ["rgb_array", "human"], "render_fps": 2,
                 "is_parallelizable": True}
 
     def __init__(self, render_mode: str | None = None, **config: Any):
         self.config = cfg = MultiIntersectionConfig.from_dict(config)
         self.render_mode = check_render_mode(render_mode, self.metadata)
-        self.metadata = {**self.metadata, "render_fps": cfg.policy_hz}
+        self.metadata = {**self.metadata, "render_fps": render_fps(cfg.policy_hz)}
+        self._window = human_window(self.render_mode, "jam/intersection-v0")
         self.possible_agents = [f"vehicle_{i}" for i in range(cfg.num_agents)]
         self.agents: list[str] = []
         obs_space = observation_space(cfg.world, cfg.max_agents, cfg.observe_raster)
@@ -84,6 +90,8 @@ class raw_env(ParallelEnv):  # noqa: N801  (PettingZoo's module convention)
         self._elapsed = 0.0
         obs = {a: self._observe(a) for a in self.agents}
         infos = {a: self._learners[a].reset_info() for a in self.agents}
+        if self.render_mode == "human":
+            self.render()
         return obs, infos
 
     def step(self, actions: dict[str, Any]):
@@ -111,6 +119,8 @@ class raw_env(ParallelEnv):  # noqa: N801  (PettingZoo's module convention)
             if terms[a] or truncs[a]:
                 self.agents.remove(a)
                 w.remove(self._learners[a].slot)  # out of the way of the others
+        if self.render_mode == "human":
+            self.render()
         return obs, rewards, terms, truncs, infos
 
     def _observe(self, agent: str) -> dict[str, np.ndarray]:
@@ -118,16 +128,20 @@ class raw_env(ParallelEnv):  # noqa: N801  (PettingZoo's module convention)
                                  self.config.observe_raster)
 
     def render(self):
-        if self.render_mode != "rgb_array" or self.world is None:
+        """"rgb_array": the frame [H, W, 3] uint8; "human": draws it in the window (also done by
+        every reset and step) and returns None; no render_mode: None."""
+        if self.render_mode is None or self.world is None:
             return None
         if self._renderer is None:
             from .render import FrameRenderer
 
             self._renderer = FrameRenderer(self.world)
-        return self._renderer.render()
+        return show_frame(self, self._renderer.render())
 
     def close(self) -> None:
         self._renderer = None
+        if self._window is not None:
+            self._window.close()
 
 
 def parallel_env(**config: Any) -> raw_env:

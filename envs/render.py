@@ -1,17 +1,22 @@
 """Colour top-down frames of a :class:`World` for people (debug view, never an observation).
 
 The static map is drawn once per layout into a base image; each frame copies it and draws the
-signals, agents and (optionally) one highlighted route with OpenCV.
+signals, agents and (optionally) one highlighted route with OpenCV. :class:`HumanWindow` shows
+those same frames in a pygame window (``render_mode="human"``; the optional ``human`` extra,
+``pip install -e ".[human]"``, installs pygame-ce).
 """
 
 from __future__ import annotations
+
+import os
+import sys
 
 import numpy as np
 
 from .config import PEDESTRIAN
 from .layout import ROAD_OVERRUN_M
 
-__all__ = ["FrameRenderer"]
+__all__ = ["FrameRenderer", "HumanWindow", "check_human_display"]
 
 # RGB colours
 ROAD = (60, 60, 64)
@@ -131,3 +136,97 @@ class FrameRenderer:
         cv2.putText(img, f"t = {w.time:6.1f} s", (8, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (255, 255, 255), 1,
                     cv2.LINE_AA)
         return img
+
+
+HUMAN_INSTALL = 'pip install -e ".[human]"  (or: pip install pygame-ce)'
+_HEADLESS_DRIVERS = ("offscreen", "dummy")
+
+
+def _pygame():
+    os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
+    try:
+        import pygame
+    except ImportError as e:
+        from gymnasium.error import DependencyNotInstalled
+
+        raise DependencyNotInstalled(f'render_mode="human" needs pygame-ce, which is not installed: {HUMAN_INSTALL}; '
+                                     'or use render_mode="rgb_array"') from e
+    return pygame
+
+
+def _no_display(why: str) -> RuntimeError:
+    return RuntimeError(f'render_mode="human" needs a display: {why}. Run it in a desktop session (X11: DISPLAY, '
+                        'Wayland: WAYLAND_DISPLAY), or set SDL_VIDEODRIVER=dummy for an invisible window (tests, CI), '
+                        'or use render_mode="rgb_array"')
+
+
+def check_human_display():
+    """Raise a clear error unless a window can be shown; returns the pygame module.
+
+    pygame-ce must be installed (:class:`gymnasium.error.DependencyNotInstalled` otherwise). With
+    ``SDL_VIDEODRIVER`` set, SDL's choice is trusted (``dummy`` gives an invisible window); without
+    it, on Linux and the BSDs, ``DISPLAY`` or ``WAYLAND_DISPLAY`` must be set, and SDL must not
+    have fallen back to a headless driver (it silently picks ``offscreen`` when it finds no display).
+    """
+    pygame = _pygame()
+    explicit = os.environ.get("SDL_VIDEODRIVER", "").strip()
+    unix = not sys.platform.startswith(("win", "darwin", "cygwin"))
+    if not explicit and unix and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+        raise _no_display("neither DISPLAY nor WAYLAND_DISPLAY is set")
+    try:
+        pygame.display.init()
+    except pygame.error as e:
+        raise _no_display(f"SDL could not open one ({e})") from e
+    driver = pygame.display.get_driver()
+    if not explicit and driver in _HEADLESS_DRIVERS:
+        pygame.display.quit()
+        raise _no_display(f"SDL found none and fell back to its {driver!r} driver")
+    return pygame
+
+
+class HumanWindow:
+    """A pygame window showing RGB frames [H, W, 3] (from :class:`FrameRenderer`) at ``fps``.
+
+    Opens on the first frame and follows the frame size (a new layout may change it); closing it
+    by hand stops further drawing. Pickles without its window (a copy opens its own)."""
+
+    def __init__(self, title: str = "intersection-jam"):
+        check_human_display()
+        self.title = title
+        self.closed = False
+        self._screen = None
+        self._clock = None
+
+    def show(self, frame: np.ndarray, fps: float | None = None) -> None:
+        if self.closed:
+            return
+        pygame = _pygame()
+        h, w = frame.shape[:2]
+        if self._screen is None or self._screen.get_size() != (w, h):
+            if not pygame.display.get_init():
+                pygame.display.init()
+            self._screen = pygame.display.set_mode((w, h))
+            pygame.display.set_caption(self.title)
+            self._clock = pygame.time.Clock()
+        for event in pygame.event.get():
+            if event.type == pygame.QUIT:  # the user closed the window
+                self.close()
+                self.closed = True
+                return
+        pygame.surfarray.blit_array(self._screen, np.ascontiguousarray(frame.swapaxes(0, 1)))
+        pygame.display.flip()
+        if fps:
+            self._clock.tick(fps)
+
+    def close(self) -> None:
+        if self._screen is not None:
+            import pygame
+
+            pygame.display.quit()
+        self._screen = self._clock = None
+
+    def __getstate__(self) -> dict:
+        return {"title": self.title, "closed": self.closed}
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state, _screen=None, _clock=None)

@@ -3,11 +3,13 @@
 Models are the physics baselines ``cv`` and ``oracle``, or trained runs: a run folder path, or a
 bare name (``mtp``, ``multipath``, ...) resolved as ``<runs>/<name>``. Every model answers through
 the same interface (``traj [B, K, F, 2]``, ``probs [B, K]``) and is scored with
-:mod:`predictor.metrics` for k = 1..15. The off-road rate uses each instance's drivable mask over a
-window wide enough for a 6 s prediction (``OFFROAD_WINDOW``: 100 m ahead, 40 m behind, 70 m to each
-side at 0.5 m/px), cut from the layout like the rasters; points beyond it count as off-road. Each
-path is checked at 5 points per 0.5 s segment (linear between the samples) so a cut corner counts,
-as in the devkit.
+:mod:`predictor.metrics` for k = 1..15. Off-road: every predicted trajectory is taken to the world
+frame (:func:`envs.geometry.target_to_world`) and checked against its layout's exact drivable area
+(:mod:`envs.drivable`, rebuilt from the layout config the dataset stores; no raster, so no window
+to fall out of) along its path linearly interpolated at most 0.1 m apart, so a trajectory that cuts
+a corner between its samples counts. As in the devkit the path runs through the predicted points
+(not from the target's current position), and Table I's off-road rate counts every predicted mode
+(``offroad_all``); ``curves.json`` and the figure also give the rate over the top k modes.
 
 Writes ``table1.md`` (the table, per-split counts, the maneuver mix and a per-maneuver breakdown),
 ``table1.json`` (model -> metric -> value), ``curves.json`` (every metric for k = 1..15) and
@@ -25,30 +27,26 @@ from typing import Any
 import numpy as np
 import torch
 
-from envs.config import RasterConfig
-from envs.layout import Layout
-from envs.raster import Rasterizer
-from predictor.metrics import offroad_points, per_instance_topk, rank_modes
+from envs.drivable import DENSE_SPACING_M, path_offroad
+from envs.geometry import target_to_world
+from predictor.metrics import per_instance_offroad, per_instance_topk
 from predictor.physics import ConstantVelocity, PhysicsOracle
 
 from .datagen import MANEUVERS, SPLITS, _atomic_write_bytes
 from .dataset import PredictionDataset, collate
 from .train import load_run, resolve_device
 
-__all__ = ["evaluate", "TABLE1_METRICS", "OFFROAD_WINDOW", "KS"]
+__all__ = ["evaluate", "TABLE1_METRICS", "OFFROAD_K", "KS"]
 
 KS = tuple(range(1, 16))
 TABLE1_METRICS = ("minADE_1", "minADE_5", "minADE_10", "minADE_15", "minFDE_1", "minFDE_5", "minFDE_10",
                   "minFDE_15", "missrate_5_2", "missrate_10_2", "offroad_rate")
 _HEADERS = ("MinADE_1", "MinADE_5", "MinADE_10", "MinADE_15", "MinFDE_1", "MinFDE_5", "MinFDE_10", "MinFDE_15",
             "MissRate_5,2", "MissRate_10,2", "Off-road rate")
-OFFROAD_WINDOW = RasterConfig(meters_per_pixel=0.5, ahead_m=100.0, behind_m=40.0, side_m=70.0)
-#: k of the off-road rate in Table I. The devkit counts every submitted mode; the paper plots the
-#: rate against k and does not say which k its table uses: we take the 15 likeliest (its largest k),
-#: so models with many modes (CoverNet: 64) are compared on the same number of trajectories
-OFFROAD_K = 15
-#: points checked per 0.5 s segment of a predicted path (linear interpolation between samples)
-SUBSTEPS = 5
+#: the off-road entry Table I reports (``curves[model][f"offroad_{OFFROAD_K}"]``): ``"all"``, every
+#: predicted mode, as the devkit's OffRoadRate counts them (``offroad_1`` .. ``offroad_15`` are the
+#: rates over the top k modes, the paper's curve)
+OFFROAD_K = "all"
 PHYSICS = ("cv", "oracle")
 
 
@@ -106,32 +104,29 @@ def _learned(model: torch.nn.Module, device: torch.device):
     return predict
 
 
-class _OffroadMasks:
-    """Wide drivable masks per instance, from each layout's geometry (one rasterizer per layout)."""
+class _Offroad:
+    """Which predicted trajectories leave the drivable area, from each instance's layout geometry
+    (:func:`envs.drivable.path_offroad`: exact, cached per layout) in the world frame."""
 
     def __init__(self, ds: PredictionDataset):
         self.ds = ds
-        self.cache: dict[Any, Rasterizer] = {}
-        self.mask = np.empty((OFFROAD_WINDOW.height, OFFROAD_WINDOW.width), np.uint8)
+        ids: dict[Any, int] = {}
+        self.layout_of_episode = np.array([ids.setdefault(lay, len(ids)) for lay in ds.layouts], np.int64)
+        self.layouts = list(ids)
 
-    def offroad(self, idx: np.ndarray, traj: np.ndarray) -> np.ndarray:
-        """bool [B, K]: does each trajectory leave the drivable area at any point."""
-        ds, w = self.ds, OFFROAD_WINDOW
-        masks = np.empty((len(idx), w.height, w.width), np.uint8)
-        for b, i in enumerate(idx):
-            lay = ds.layouts[int(ds.episode_index[i])]
-            r = self.cache.get(lay)
-            if r is None:
-                r = self.cache[lay] = Rasterizer(Layout(lay), w)
-            r.drivable_mask(ds.inst["origin"][i], float(ds.inst["heading"][i]), out=masks[b])
-        # the path between samples counts too (the devkit interpolates it): the origin, the samples and
-        # SUBSTEPS - 1 linear points in between each pair, so a cut corner is seen
-        path = np.concatenate((np.zeros_like(traj[:, :, :1]), traj), 2)
-        a = np.arange(1, SUBSTEPS + 1) / SUBSTEPS
-        dense = (path[:, :, :-1, None] * (1 - a)[:, None] + path[:, :, 1:, None] * a[:, None]).reshape(
-            *traj.shape[:2], -1, 2)
-        pts = offroad_points(dense, masks, meters_per_pixel=w.meters_per_pixel, ahead_m=w.ahead_m, side_m=w.side_m)
-        return pts.any(-1)
+    def __call__(self, idx: np.ndarray, traj: np.ndarray) -> np.ndarray:
+        """bool [B, K]: does trajectory ``traj [B, K, F, 2]`` (target frame) of instance ``idx [B]``
+        leave the drivable area anywhere along its path."""
+        ds = self.ds
+        origin = ds.inst["origin"][idx].astype(np.float64)
+        heading = ds.inst["heading"][idx].astype(np.float64)[:, None, None]
+        world = target_to_world(traj, (origin[:, 0, None, None], origin[:, 1, None, None]), heading)
+        lay = self.layout_of_episode[ds.episode_index[idx]]
+        off = np.empty(traj.shape[:2], bool)
+        for u in np.unique(lay):
+            sel = lay == u
+            off[sel] = path_offroad(self.layouts[u], world[sel], DENSE_SPACING_M)
+        return off
 
 
 class _Indexed(torch.utils.data.Dataset):
@@ -177,7 +172,7 @@ def evaluate(data: str | os.PathLike, models: list[str], out: str | os.PathLike,
         first = next(k for k in groups if k)
         groups[first] = groups.pop("") + groups[first]
     per: dict[str, dict[str, np.ndarray]] = {}
-    masks = _OffroadMasks(base)
+    offroad = _Offroad(base)
     for key, group in groups.items():
         ds = base if not key else PredictionDataset(data, split, raster=json.loads(key), verify=False)
         sub = torch.utils.data.Subset(_Indexed(ds), idx_all.tolist()) if n < len(ds) else _Indexed(ds)
@@ -191,12 +186,7 @@ def evaluate(data: str | os.PathLike, models: list[str], out: str | os.PathLike,
             for e in group:
                 o = e.predict(batch)
                 traj, probs = o["traj"].numpy(), o["probs"].numpy()
-                m = per_instance_topk(traj, probs, gt, KS)
-                off = masks.offroad(idx, traj)  # [B, K]
-                ranked = np.take_along_axis(off, rank_modes(probs), 1).cumsum(1)
-                K = traj.shape[1]
-                for k in KS:
-                    m[f"offroad_{k}"] = ranked[:, min(k, K) - 1] / min(k, K)
+                m = per_instance_topk(traj, probs, gt, KS) | per_instance_offroad(offroad(idx, traj), probs, KS)
                 acc = per.setdefault(e.name, {})
                 for k, v in m.items():
                     acc.setdefault(k, []).append(v)

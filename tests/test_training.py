@@ -7,12 +7,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+import torch.nn.functional as F
 
 from predictor.registry import build_model
 from training.cli import main as jam
 from training.datagen import generate, preset_config
 from training.evaluate import KS, TABLE1_METRICS, evaluate
-from training.train import CheckpointError, load_checkpoint, load_run, train, train_config
+from training.train import CheckpointError, dataset_fingerprint, load_checkpoint, load_run, train, train_config
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = {"split_sizes": (96, 32, 32, 16), "episodes_per_shard": 1, "episode_s": 12.0, "seen_layouts": 2,
@@ -67,7 +68,8 @@ def test_mtp_trains_checkpoints_and_resumes_exactly(data, tmp_path, monkeypatch)
         train(data, "mtp", _cfg(), tmp_path / "cut", progress=False)
     monkeypatch.setattr(T, "_validate", real)
     assert load_checkpoint(tmp_path / "cut" / "last.pt")["state"]["epoch"] == 1
-    train(data, "mtp", _cfg(), tmp_path / "cut", resume=True, progress=False)
+    # loader processes and the logging interval cannot change the weights: a resume may change them
+    train(data, "mtp", _cfg(num_workers=1, log_every=1), tmp_path / "cut", resume=True, progress=False)
     ck_cut = load_checkpoint(tmp_path / "cut" / "last.pt")
     _same_state(ck_full["model_state"], ck_cut["model_state"])
     assert ck_full["state"]["history"][-1]["minADE_5"] == ck_cut["state"]["history"][-1]["minADE_5"]
@@ -91,19 +93,33 @@ def test_resume_refuses_wrong_model_or_config(data, tmp_path):
     (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
     with pytest.raises(CheckpointError, match="junk.pt"):
         load_checkpoint(tmp_path / "junk.pt")
-    # another dataset (here: a copy elsewhere) is refused: best/early-stopping state would be meaningless
-    import shutil
-
-    shutil.copytree(data, tmp_path / "copy")
-    with pytest.raises(CheckpointError, match="root"):
-        train(tmp_path / "copy", "mtp", _cfg(epochs=2), tmp_path / "r", resume=True, progress=False)
-    # extending the epoch budget is allowed; the schedule keeps the horizon the run started with
-    s = train(data, "mtp", _cfg(epochs=2), tmp_path / "r", resume=True, progress=False)
+    # extending the epoch budget is allowed; the schedule keeps the horizon the run started with; settings
+    # that cannot change the weights may change too
+    s = train(data, "mtp", _cfg(epochs=2, max_val_batches=1, log_every=3), tmp_path / "r", resume=True,
+              progress=False)
     assert s["epochs"] == 2
     ck = load_checkpoint(tmp_path / "r" / "last.pt")
     assert ck["state"]["schedule_epochs"] == 1
     lines = (tmp_path / "r" / "metrics.jsonl").read_text().splitlines()
     assert [json.loads(x)["epoch"] for x in lines] == [1, 2]
+
+
+def test_resume_follows_a_moved_dataset_and_refuses_another(data, tmp_path):
+    import shutil
+
+    shutil.copytree(data, tmp_path / "here")
+    train(tmp_path / "here", "mtp", _cfg(epochs=1), tmp_path / "r", progress=False)
+    (tmp_path / "here").rename(tmp_path / "there")  # the folder moves: the data are the same
+    s = train(tmp_path / "there", "mtp", _cfg(epochs=2), tmp_path / "r", resume=True, progress=False)
+    assert s["epochs"] == 2
+    ck = load_checkpoint(tmp_path / "r" / "last.pt")
+    assert ck["data"]["fingerprint"] == dataset_fingerprint(json.loads((data / "manifest.json").read_text()))
+    # another dataset: the same files under another generation config (here: another seed in the manifest)
+    man = json.loads((tmp_path / "there" / "manifest.json").read_text())
+    man["config"]["seed"] += 1
+    (tmp_path / "there" / "manifest.json").write_text(json.dumps(man))
+    with pytest.raises(CheckpointError, match=r"contents \(config and shard hashes\).*do not match"):
+        train(tmp_path / "there", "mtp", _cfg(epochs=3), tmp_path / "r", resume=True, progress=False)
 
 
 def test_schedule_warms_up_then_decays_and_holds_past_its_horizon():
@@ -122,9 +138,165 @@ def test_data_decides_the_horizon_but_a_conflicting_setting_is_an_error(data, tm
               progress=False)
 
 
-def test_bf16_autocast_trains(data, tmp_path):
+def _record_dtypes(monkeypatch) -> list[torch.dtype]:
+    """Make train() build models whose first linear layer records the dtype of its output."""
+    import training.train as T
+
+    seen: list[torch.dtype] = []
+    real = T.build_model
+
+    def build(*a, **k):
+        m = real(*a, **k)
+        m.fc[0].register_forward_hook(lambda mod, inp, out: seen.append(out.dtype))
+        return m
+
+    monkeypatch.setattr(T, "build_model", build)
+    return seen
+
+
+def test_bf16_autocast_engages_inside_the_forward_pass(data, tmp_path, monkeypatch):
+    seen = _record_dtypes(monkeypatch)
     s = train(data, "covernet", _cfg(epochs=1, bf16=True), tmp_path / "bf16", progress=False)
     assert np.isfinite(s["minADE_5"])
+    assert seen and set(seen) == {torch.bfloat16}  # training and validation batches alike
+    seen.clear()
+    train(data, "covernet", _cfg(epochs=1), tmp_path / "fp32", progress=False)
+    assert seen and set(seen) == {torch.float32}
+
+
+def test_nested_overrides_merge_into_the_preset():
+    from training.cli import _parse_sets
+
+    # the paper's 0.1 m/px survives a --set of another raster field
+    cfg = train_config("paper", **_parse_sets(["raster.fade_history=false"]))
+    assert cfg.raster == {"meters_per_pixel": 0.1, "fade_history": False}
+    assert cfg.model == {"backbone": {"kind": "resnet50"}}
+    cfg = train_config("paper", **_parse_sets(["model.backbone.pretrained=w.pt", "model.modes=8"]))
+    assert cfg.model == {"backbone": {"kind": "resnet50", "pretrained": "w.pt"}, "modes": 8}
+    cfg = train_config("tiny", model={"backbone": {"widths": [8, 8, 8]}})
+    assert cfg.model == {"hidden": 32, "backbone": {"widths": [8, 8, 8]}}
+    # a JSON object given to --set merges with the pairs before it, in either order
+    assert _parse_sets(["model.modes=8", 'model={"hidden": 4}']) == {"model": {"modes": 8, "hidden": 4}}
+    assert _parse_sets(['model={"hidden": 4}', "model.modes=8"]) == {"model": {"modes": 8, "hidden": 4}}
+    with pytest.raises(ValueError, match="'model' is set twice, as a group and as a value"):
+        _parse_sets(["model.modes=8", "model=3"])
+    with pytest.raises(ValueError, match="empty part"):
+        _parse_sets(["model..modes=8"])
+
+
+def test_a_json_config_file_merges_with_set_overrides(tmp_path):
+    f = tmp_path / "c.json"
+    f.write_text(json.dumps({"raster": {"meters_per_pixel": 0.25, "side_m": 20.0}, "epochs": 3}))
+    cfg = train_config(str(f), raster={"fade_history": False}, epochs=4)
+    assert cfg.raster == {"meters_per_pixel": 0.25, "side_m": 20.0, "fade_history": False} and cfg.epochs == 4
+
+
+def test_raster_override_merges_into_the_datasets_raster(data, monkeypatch):
+    import training.train as T
+
+    man = json.loads((data / "manifest.json").read_text())
+    man["config"]["world"]["raster"] = {**man["config"]["world"]["raster"], "side_m": 20.0, "image_size": [100, 80]}
+    monkeypatch.setattr(T, "load_manifest", lambda root: man)
+    r = T._raster_config(data, {"meters_per_pixel": 0.25})
+    # the dataset's extents are kept, its image-size check (of the old resolution) is dropped
+    assert (r.meters_per_pixel, r.side_m, r.ahead_m, r.image_size) == (0.25, 20.0, 40.0, None)
+    assert T._raster_config(data, {}) is None  # no override: the dataset's own config
+    with pytest.raises(ValueError, match="TrainConfig.raster.*whole number"):
+        T._raster_config(data, {"meters_per_pixel": 0.3})
+
+
+# ------------------------------------------------------------------------------------------------
+# model targets on hand-made cases
+F_STEPS = 4
+SMALL = {"hidden": 8, "future_steps": F_STEPS, "backbone": {"widths": [8]}}
+
+
+def _lines(*lateral: float) -> torch.Tensor:
+    """Trajectories [len(lateral), F, 2] at constant lateral offsets, 1 m per step ahead."""
+    y = torch.arange(1, F_STEPS + 1, dtype=torch.float32)
+    return torch.stack([torch.stack((torch.full_like(y, x), y), 1) for x in lateral])
+
+
+def test_mtp_regresses_and_classifies_the_mode_of_lowest_average_displacement():
+    m = build_model("mtp", {**SMALL, "modes": 3})
+    gt = _lines(0.0)
+    a = _lines(0.6)[0]  # 0.6 m off everywhere: ADE 0.6, FDE 0.6
+    b = _lines(0.0)[0].clone()
+    b[-1, 0] = 2.0  # on the gt but its last point 2 m off: ADE 0.5, FDE 2 -> the best by ADE
+    c = _lines(5.0)[0]
+    traj = torch.stack((a, b, c))[None]
+    logits = torch.tensor([[0.3, -1.2, 2.0]])
+    terms = m.loss({"traj": traj, "logits": logits}, {"future": gt})
+    torch.testing.assert_close(terms["classification"], F.cross_entropy(logits, torch.tensor([1])))
+    torch.testing.assert_close(terms["regression"], F.smooth_l1_loss(b, gt[0]))
+    # only the best mode receives the regression gradient
+    traj.requires_grad_(True)
+    m.loss({"traj": traj, "logits": logits}, {"future": gt})["regression"].backward()
+    assert traj.grad[0, 1].abs().sum() > 0 and traj.grad[0, [0, 2]].abs().sum() == 0
+
+
+def test_multipath_regresses_the_residual_to_the_nearest_anchor():
+    m = build_model("multipath", {**SMALL, "modes": 3})
+    anchors = _lines(-4.0, 0.0, 4.0)
+    m.trajectory_set.copy_(anchors)
+    m.fitted.fill_(True)
+    gt = _lines(3.0)  # nearest anchor: 2 (1 m off), although mode 1's prediction below hits it exactly
+    residual = torch.zeros(1, 3, F_STEPS, 2)
+    residual[0, 1, :, 0] = 3.0
+    logits = torch.tensor([[1.0, 0.5, -0.5]])
+    out = {"traj": anchors + residual, "residual": residual, "logits": logits}
+    terms = m.loss(out, {"future": gt})
+    torch.testing.assert_close(terms["classification"], F.cross_entropy(logits, torch.tensor([2])))
+    # target gt - anchor_2 = -1 m in x at every step: 0.5 * mean over steps of |r - target|^2 = 0.5
+    torch.testing.assert_close(terms["regression"], torch.tensor(0.5))
+    residual[0, 2, :, 0] = -1.0  # the exact residual: no regression loss left
+    assert float(m.loss(out, {"future": gt})["regression"]) == 0.0
+
+
+def test_covernet_classifies_the_nearest_member_of_its_set():
+    m = build_model("covernet", {**SMALL, "modes": 4})
+    members = _lines(-6.0, -2.0, 2.0, 6.0)
+    m.trajectory_set.copy_(members)
+    m.fitted.fill_(True)
+    gt = torch.cat((_lines(1.2), _lines(-5.0), _lines(0.1)))  # nearest: 2, 0, 2 (0.1 is nearer 2 than -2)
+    logits = torch.randn(3, 4, generator=torch.Generator().manual_seed(0))
+    traj = members[None].expand(3, -1, -1, -1)
+    terms = m.loss({"traj": traj, "logits": logits}, {"future": gt})
+    torch.testing.assert_close(terms["loss"], F.cross_entropy(logits, torch.tensor([2, 0, 2])))
+
+
+@pytest.fixture
+def one_thread():
+    """Tiny models train fastest on one thread (two contend with the other processes here)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+@pytest.mark.parametrize("name", ["mtp", "multipath", "covernet"])
+def test_each_model_overfits_one_fixed_batch(name, one_thread):
+    torch.manual_seed(0)
+    g = torch.Generator().manual_seed(0)
+    t = torch.arange(1, 13, dtype=torch.float32)[:, None] * 0.5
+    fut = torch.stack([torch.cat((0 * t, 5 * t), 1), torch.cat((0.3 * t ** 2, 8 * t), 1),
+                       torch.cat((-0.4 * t ** 2, 6 * t), 1), torch.cat((0 * t, 0.5 * t), 1)])
+    batch = {"raster": torch.randint(0, 256, (4, 9, 32, 32), dtype=torch.uint8, generator=g),
+             "history": torch.randn(4, 5, 5, generator=g), "future": fut}
+    m = build_model(name, {"hidden": 32, "modes": 4 if name != "covernet" else 8,
+                           "backbone": {"widths": [8, 8, 8]}})
+    if hasattr(m, "fit_to_data"):  # anchors / set from noisy copies of the batch's futures
+        m.fit_to_data(np.concatenate([fut.numpy() + np.random.default_rng(i).normal(0, 1.0, fut.shape)
+                                      for i in range(4)]))
+    opt = torch.optim.Adam(m.parameters(), lr=1e-2)
+    losses = []
+    for _ in range(60):
+        loss = m.loss(m(batch), batch)["loss"]
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(float(loss.detach()))
+    assert losses[-1] < 0.1 * losses[0], losses[::10]
 
 
 def test_train_config_errors_name_the_key():
@@ -195,8 +367,48 @@ def test_evaluate_writes_table1_with_every_model_and_metric(data, tmp_path):
     assert all(f"minADE_{k}" in curves["mtp"] and f"offroad_{k}" in curves["mtp"] for k in KS)
     assert (out / "metrics_vs_k.png").stat().st_size > 1000
     assert rep["instances"] == 32
+    # Table I's off-road rate counts every one of MTP's 16 modes (the devkit's rate), computed here anew:
+    # its predictions, in the world frame, along paths interpolated every 0.1 m against the exact layout
+    from envs.drivable import path_offroad
+    from envs.geometry import target_to_world
+    from training.dataset import PredictionDataset, collate
+
+    model, ck = load_run(runs / "mtp")
+    ds = PredictionDataset(data, "test", raster=ck["data"]["raster"])
+    with torch.no_grad():
+        traj = model(collate(ds.__getitems__(list(range(len(ds))))))["traj"].numpy()
+    assert traj.shape[1] == 16
+    off = np.array([path_offroad(ds.layouts[ds.episode_index[i]],
+                                 target_to_world(traj[i], ds.inst["origin"][i], float(ds.inst["heading"][i])))
+                    for i in range(len(ds))])
+    assert table["mtp"]["offroad_rate"] == pytest.approx(off.mean(), abs=1e-12)
+    assert curves["mtp"]["offroad_all"] == table["mtp"]["offroad_rate"]
+    assert table["cv"]["offroad_rate"] == curves["cv"]["offroad_15"]  # one mode: every k alike
     with pytest.raises(ValueError, match="no run folder"):
         evaluate(data, ["cv", "nope"], out, runs=runs, workers=0, progress=False)
+
+
+def test_offroad_of_ground_truth_and_shifted_futures(data):
+    """The evaluator's check in the target frame: every ground-truth future is on the road; the same
+    future 30 m to the side leaves it; both as the geometry says, instance by instance."""
+    from envs.drivable import on_road, path_offroad
+    from envs.geometry import target_to_world
+    from training.dataset import PredictionDataset
+    from training.evaluate import _Offroad
+
+    ds = PredictionDataset(data, "test", with_raster=False)
+    idx = np.arange(len(ds))
+    gt = ds.inst["future"][idx].astype(np.float64)
+    shifted = gt + [30.0, 0.0]
+    check = _Offroad(ds)
+    off = check(idx, np.stack((gt, shifted, -shifted), 1))  # [N, 3]: gt, 30 m right, 30 m left and behind
+    assert not off[:, 0].any()
+    assert off[:, 1:].mean() > 0.9
+    for i in idx:
+        lay, o, h = ds.layouts[ds.episode_index[i]], ds.inst["origin"][i], float(ds.inst["heading"][i])
+        assert on_road(lay, o)  # the target frame's origin is the target, on the road
+        for j, t in enumerate((gt[i], shifted[i], -shifted[i])):
+            assert off[i, j] == path_offroad(lay, target_to_world(t, o, h))
 
 
 def test_cli_train_and_evaluate(data, tmp_path, capsys):

@@ -92,7 +92,10 @@ def _dataset_stats(args: argparse.Namespace) -> int:
 
 
 def _parse_sets(pairs: list[str] | None) -> dict:
-    """``--set key=value`` pairs (value parsed as JSON, else a string); dotted keys nest."""
+    """``--set key=value`` pairs (value parsed as JSON, else a string); dotted keys nest, and a JSON
+    object merges with what earlier pairs set under the same key (as all overrides merge)."""
+    from .train import _deep_merge
+
     out: dict = {}
     for pair in pairs or []:
         key, sep, raw = pair.partition("=")
@@ -104,10 +107,16 @@ def _parse_sets(pairs: list[str] | None) -> dict:
             val = raw
         d = out
         *parents, leaf = key.split(".")
+        if not all(parents) or not leaf:
+            raise ValueError(f"--set {pair!r}: the key {key!r} has an empty part")
         for p in parents:
             d = d.setdefault(p, {})
             if not isinstance(d, dict):
                 raise ValueError(f"--set {pair!r}: {p!r} is set twice, as a value and as a group")
+        if isinstance(d.get(leaf), dict):
+            if not isinstance(val, dict):
+                raise ValueError(f"--set {pair!r}: {leaf!r} is set twice, as a group and as a value")
+            val = _deep_merge(d[leaf], val)
         d[leaf] = val
     return out
 
@@ -173,7 +182,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--model", required=True, help="mtp, multipath or covernet")
     t.add_argument("--config", default="default", help="training preset (default, tiny, paper) or a JSON file")
     t.add_argument("--set", action="append", metavar="KEY=VALUE",
-                   help="override a TrainConfig field (JSON value; dotted keys nest: model.modes=8)")
+                   help="override a TrainConfig field (JSON value; dotted keys nest: model.modes=8; a nested "
+                   "setting merges into the preset's, e.g. --config paper --set raster.fade_history=false)")
     t.add_argument("--out", help="run folder (default: runs/MODEL)")
     t.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N or auto")
     t.add_argument("--resume", nargs="?", const=True, metavar="CHECKPOINT",

@@ -34,11 +34,11 @@ from envs.config import ConfigBase, RasterConfig, _fail
 from predictor.metrics import per_instance_topk
 from predictor.registry import MODELS, build_model, model_config
 
-from .datagen import _atomic_write_bytes
+from .datagen import _atomic_write_bytes, load_manifest
 from .dataset import PredictionDataset, collate
 
 __all__ = ["TrainConfig", "TRAIN_PRESETS", "train_config", "train", "load_checkpoint", "load_run", "CheckpointError",
-           "CHECKPOINT_FORMAT", "VAL_KS"]
+           "CHECKPOINT_FORMAT", "VAL_KS", "RESUMABLE_CHANGES", "dataset_fingerprint"]
 
 CHECKPOINT_FORMAT = "intersection-jam-predictor"
 CHECKPOINT_VERSION = 1
@@ -78,7 +78,8 @@ class TrainConfig(ConfigBase):
     num_workers: int = 2
     """DataLoader worker processes per training process (0: load in the main process)."""
     raster: dict = field(default_factory=dict)
-    """RasterConfig fields overriding the dataset's (e.g. ``{"meters_per_pixel": 0.1}``)."""
+    """RasterConfig fields merged over the dataset's raster config (e.g. ``{"meters_per_pixel": 0.1}``
+    keeps the dataset's extents)."""
     augment_flip: bool = False
     """Mirror training instances left/right with probability 0.5."""
     max_train_batches: int = 0
@@ -135,7 +136,9 @@ TRAIN_PRESETS: dict[str, dict[str, Any]] = {
 
 
 def train_config(name_or_path: str, **overrides: Any) -> TrainConfig:
-    """A preset by name, or a JSON file of TrainConfig fields, with ``overrides`` on top."""
+    """A preset by name, or a JSON file of TrainConfig fields, with ``overrides`` on top. A dict
+    override merges into the config's dict field (recursively): ``--config paper --set
+    raster.fade_history=false`` keeps the paper's 0.1 m/px."""
     if name_or_path in TRAIN_PRESETS:
         data = json.loads(json.dumps(TRAIN_PRESETS[name_or_path]))
     elif name_or_path.endswith(".json") or os.path.sep in name_or_path:
@@ -151,15 +154,11 @@ def train_config(name_or_path: str, **overrides: Any) -> TrainConfig:
     else:
         raise ValueError(f"unknown training config {name_or_path!r}; presets: {', '.join(TRAIN_PRESETS)} "
                          "(or a path to a JSON file)")
-    for k, v in overrides.items():
-        if k == "model" and isinstance(v, dict):
-            data["model"] = _deep_merge(data.get("model", {}), v)
-        else:
-            data[k] = v
-    return TrainConfig.from_dict(data)
+    return TrainConfig.from_dict(_deep_merge(data, overrides))
 
 
 def _deep_merge(a: dict, b: dict) -> dict:
+    """``b`` over ``a``: dicts under the same key merge (recursively), anything else replaces."""
     out = dict(a)
     for k, v in b.items():
         out[k] = _deep_merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
@@ -257,11 +256,50 @@ def _atomic_write_text(path: Path, text: str) -> None:
     _atomic_write_bytes(path, text.encode())
 
 
+def dataset_fingerprint(manifest: dict[str, Any]) -> str:
+    """SHA-256 of what a dataset holds, from its manifest: the generation config and every shard's
+    hash, per split. Where the folder lies plays no part: a moved or copied dataset keeps it."""
+    import hashlib
+
+    shards = {s: {k: sh["sha256"] for k, sh in sp["shards"].items()} for s, sp in manifest["splits"].items()}
+    blob = json.dumps({"config": manifest["config"], "schema": manifest.get("schema"), "shards": shards},
+                      sort_keys=True)
+    return hashlib.sha256(blob.encode()).hexdigest()
+
+
 def _data_identity(ds: PredictionDataset) -> dict[str, Any]:
     m = ds.manifest
-    return {"root": str(ds.root.resolve()), "preset": m["config"].get("preset"), "schema": m.get("schema"),
-            "raster": ds.raster_config.to_dict(), "history_steps": int(ds.T),
+    return {"fingerprint": dataset_fingerprint(m), "root": str(ds.root.resolve()), "preset": m["config"].get("preset"),
+            "schema": m.get("schema"), "raster": ds.raster_config.to_dict(), "history_steps": int(ds.T),
             "future_steps": int(ds.inst["future"].shape[1]), "history_hz": m["config"]["world"]["history_hz"]}
+
+
+#: what must match between a checkpoint's dataset and the one a resumed run opens (``root``, the
+#: folder, is recorded but not compared: the fingerprint identifies the data wherever they lie)
+_DATA_KEYS = ("fingerprint", "preset", "schema", "raster", "history_steps", "future_steps", "history_hz")
+
+
+def _check_same_data(saved: dict[str, Any], ident: dict[str, Any], data) -> None:
+    keys = _DATA_KEYS if "fingerprint" in saved else ("root",) + _DATA_KEYS[1:]  # a checkpoint from before
+    for key in keys:
+        if saved.get(key) != ident[key]:
+            what = "contents (config and shard hashes)" if key == "fingerprint" else key
+            raise CheckpointError(f"--data {data}: its {what} ({ident[key]}) do not match the checkpoint's "
+                                  f"({saved.get(key)}); resume on the dataset the run was trained on")
+
+
+def _raster_config(data, override: dict[str, Any]) -> RasterConfig | None:
+    """The dataset's raster config with ``TrainConfig.raster`` merged on top (None: the dataset's own).
+    The dataset's ``image_size`` check is dropped when the override does not restate it."""
+    if not override:
+        return None
+    base = dict(load_manifest(data)["config"]["world"]["raster"])
+    if "image_size" not in override:
+        base.pop("image_size", None)
+    try:
+        return RasterConfig.from_dict(_deep_merge(base, override))
+    except ValueError as e:
+        raise ValueError(f"TrainConfig.raster {override} on the dataset's raster {base}: {e}") from e
 
 
 # ------------------------------------------------------------------------------------------------
@@ -356,15 +394,12 @@ def train(data: str | os.PathLike, model_name: str, config: TrainConfig, out: st
         _check_compatible(ck, mcfg, config, ck_path)
     elif (out / "last.pt").exists():
         raise ValueError(f"{out} holds a run already (last.pt); pass --resume to continue it or choose another --out")
-    raster = config.raster or None
+    raster = _raster_config(data, config.raster)
     train_ds = PredictionDataset(data, "train", raster=raster, augment_flip=config.augment_flip, seed=config.seed)
     val_ds = PredictionDataset(data, "val", raster=raster, verify=False)
     ident = _data_identity(train_ds)
     if ck is not None:
-        for key in ("root", "preset", "schema", "raster", "history_steps", "future_steps", "history_hz"):
-            if ck["data"].get(key) != ident[key]:
-                raise CheckpointError(f"--data {data}: its {key} ({ident[key]}) differs from the checkpoint's "
-                                      f"({ck['data'].get(key)}); resume on the dataset the run was trained on")
+        _check_same_data(ck["data"], ident, data)
         if ck["world_size"] != dist.world:
             raise CheckpointError(f"the run was trained by {ck['world_size']} process(es), this is {dist.world}: "
                                   "resume with the same number, so the epoch order and schedule stay exact")
@@ -398,7 +433,10 @@ def train(data: str | os.PathLike, model_name: str, config: TrainConfig, out: st
 
     sampler = torch.utils.data.DistributedSampler(train_ds, num_replicas=dist.world, rank=dist.rank, shuffle=True,
                                                   seed=config.seed, drop_last=False)
+    # the loaders draw their worker seeds from their own generator, so the global torch RNG (saved in the
+    # checkpoint) advances the same whatever num_workers is: a resume may change it
     loader_kw = {"num_workers": config.num_workers, "collate_fn": collate, "pin_memory": dev.type == "cuda",
+                 "generator": torch.Generator().manual_seed(config.seed),
                  # augmentation draws per epoch (set_epoch): workers must be forked again each epoch
                  "persistent_workers": config.num_workers > 0 and not config.augment_flip}
     train_dl = torch.utils.data.DataLoader(train_ds, batch_size=config.batch_size, sampler=sampler, **loader_kw)
@@ -519,9 +557,14 @@ def _validate(ddp, model, dl, dev, config: TrainConfig, dist: _Dist, progress: b
     return v.result(dist, dev)
 
 
+#: TrainConfig fields a resumed run may change: the epoch budget and patience (extended), and what
+#: cannot change the weights: loader processes, logging interval, validation batches (which only
+#: change what validation measures)
+RESUMABLE_CHANGES = ("epochs", "patience", "num_workers", "log_every", "max_val_batches")
+
+
 def _check_compatible(ck: dict[str, Any], mcfg, config: TrainConfig, path: Path) -> None:
-    """A resumed run must keep the model and every training setting except the epoch budget and
-    early-stopping patience (which may be extended)."""
+    """A resumed run must keep the model and every training setting except :data:`RESUMABLE_CHANGES`."""
     saved_m = dict(ck["model_config"])
     now_m = mcfg.to_dict()
     saved_m.pop("future_steps", None)
@@ -532,11 +575,11 @@ def _check_compatible(ck: dict[str, Any], mcfg, config: TrainConfig, path: Path)
                               "resume with the same --config or start a new run")
     saved_t = dict(ck["train_config"])
     now_t = config.to_dict()
-    for k in ("epochs", "patience"):
+    for k in RESUMABLE_CHANGES:
         saved_t.pop(k, None)
         now_t.pop(k, None)
     if saved_t != now_t:
         diff = sorted(k for k in set(saved_t) | set(now_t) if saved_t.get(k) != now_t.get(k))
         raise CheckpointError(f"{path}: the training config differs from the checkpoint's in {', '.join(diff)}; "
-                              "only epochs and patience may change on --resume")
+                              f"only {', '.join(RESUMABLE_CHANGES)} may change on --resume")
 

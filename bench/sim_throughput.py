@@ -23,7 +23,7 @@ import numpy as np  # noqa: E402
 
 from envs import World, WorldConfig  # noqa: E402
 
-BUSY = {"max_vehicles": 20, "max_pedestrians": 10, "vehicle_rate_per_arm": 0.2, "pedestrian_rate_per_arm": 0.1}
+BUSY = {"max_vehicles": 20, "max_pedestrians": 10, "vehicle_demand_vphpl": 360.0, "pedestrian_rate_per_arm": 0.1}
 
 
 def sim_throughput(blocks: int, steps: int) -> dict:

@@ -17,6 +17,7 @@ __all__ = [
     "ConfigBase",
     "LayoutConfig",
     "TrafficConfig",
+    "TRAFFIC_PRESETS",
     "RasterConfig",
     "WorldConfig",
     "VEHICLE_CLASSES",
@@ -134,12 +135,21 @@ class LayoutConfig(ConfigBase):
     sidewalk_width_m: float = 3.0
     crosswalk_width_m: float = 4.0
     signalized: bool = True
-    """Traffic lights (one vehicle phase per arm, then an exclusive pedestrian phase). False: priority
-    rules (a major road, stop-controlled minor arms) with gap acceptance."""
+    """Traffic lights (see ``signal_plan``). False: priority rules (a major road, stop-controlled
+    minor arms) with gap acceptance."""
+    signal_plan: str = "auto"
+    """Signalized only. ``"two_phase"``: opposite arms share a phase, their left turns are permitted
+    (yielding to oncoming traffic and to pedestrians), pedestrians walk on the crosswalks parallel to
+    the moving traffic; an arm without an opposite gets a phase of its own. ``"split"``: one phase
+    per arm, then an exclusive pedestrian phase. ``"auto"``: two-phase where two arms lie opposite
+    each other (the movement between them is a straight one), split otherwise. See
+    :mod:`envs.signals`."""
     major_arms: tuple[int, int] | None = None
     """Unsignalized only: the two arms of the major road. None: the pair closest to opposite."""
     speed_limit_mps: float = 11.1
     green_s: float = 12.0
+    """Green of each vehicle phase, s (a two-phase green that cannot hold the pedestrian walk and
+    clearance intervals is lengthened to fit them)."""
     yellow_s: float = 3.0
     all_red_s: float = 2.0
     ped_walk_s: float = 7.0
@@ -191,13 +201,50 @@ class LayoutConfig(ConfigBase):
         self._range("speed_limit_mps", 2.0, 40.0)
         self._positive("green_s", "yellow_s", "ped_walk_s", "ped_clearance_speed_mps")
         self._nonneg("all_red_s")
+        if self.signal_plan not in SIGNAL_PLANS:
+            _fail(cn, "signal_plan", f"must be one of {', '.join(map(repr, SIGNAL_PLANS))}, got {self.signal_plan!r}")
+        if self.signal_plan == "two_phase" and not self.opposite_pairs:
+            _fail(cn, "signal_plan", f"'two_phase' needs two arms opposite each other (150-210 degrees apart); "
+                  f"arms at {list(self.arm_angles_deg)} have none: use 'split' or 'auto'")
         # settings that only one kind of junction uses must not be given to the other
         if self.signalized and self.major_arms is not None:
             _fail(cn, "major_arms", "applies only to unsignalized junctions (signalized=False)")
         if not self.signalized:
-            for name in ("green_s", "yellow_s", "all_red_s", "ped_walk_s", "ped_clearance_speed_mps"):
+            for name in ("signal_plan", "green_s", "yellow_s", "all_red_s", "ped_walk_s", "ped_clearance_speed_mps"):
                 if getattr(self, name) != _LAYOUT_DEFAULTS[name]:
                     _fail(cn, name, "applies only to signalized junctions (signalized=True)")
+
+    @property
+    def opposite_pairs(self) -> tuple[tuple[int, int], ...]:
+        """Disjoint pairs of opposite arms (150-210 degrees apart: the movement between them is a
+        straight one), the most nearly opposite first."""
+        a = self.arm_angles_deg
+        k = len(a)
+        cand = sorted((abs(180.0 - (a[j] - a[i]) % 360.0), i, j) for i in range(k) for j in range(i + 1, k))
+        used: set[int] = set()
+        pairs = []
+        for dev, i, j in cand:
+            if dev <= 30.0 and i not in used and j not in used:
+                pairs.append((i, j))
+                used |= {i, j}
+        return tuple(pairs)
+
+    @property
+    def signal_plan_resolved(self) -> str:
+        """``"two_phase"`` or ``"split"`` (what ``"auto"`` means for these arms)."""
+        if self.signal_plan == "auto":
+            return "two_phase" if self.opposite_pairs else "split"
+        return self.signal_plan
+
+    @property
+    def phase_groups(self) -> tuple[tuple[int, ...], ...]:
+        """The arms released together in each vehicle phase, in phase order."""
+        if self.signal_plan_resolved == "split":
+            return tuple((a,) for a in range(self.num_arms))
+        pairs = self.opposite_pairs
+        paired = {a for p in pairs for a in p}
+        groups = [*pairs, *((a,) for a in range(self.num_arms) if a not in paired)]
+        return tuple(sorted(groups, key=min))
 
     @property
     def lanes(self) -> tuple[int, ...]:
@@ -206,6 +253,7 @@ class LayoutConfig(ConfigBase):
         return tuple(lanes) if isinstance(lanes, tuple) else (lanes,) * self.num_arms
 
 
+SIGNAL_PLANS = ("auto", "two_phase", "split")
 _LAYOUT_DEFAULTS = {f.name: f.default for f in dataclasses.fields(LayoutConfig)}
 
 #: Driver styles: name -> (desired speed factor, time headway s, max accel m/s^2, comfortable decel
@@ -221,13 +269,20 @@ DRIVER_STYLES: dict[str, tuple[float, float, float, float, float, float, float]]
 class TrafficConfig(ConfigBase):
     """Demand and behaviour of the scripted vehicles and pedestrians."""
 
-    max_vehicles: int = 24
+    max_vehicles: int = 48
     """Capacity of vehicle slots (the most vehicles alive at once)."""
     max_pedestrians: int = 12
-    vehicle_rate_per_arm: float = 0.12
-    """Mean vehicle arrivals per second at each arm end (Poisson). An arrival that finds its lane
-    entry occupied or no free slot is dropped."""
+    vehicle_demand_vphpl: float = 140.0
+    """Demand: mean vehicle arrivals per hour per inbound lane at each arm end (Poisson), so an arm
+    with n lanes receives n times this. An arrival that finds its lane's entry occupied (or every
+    slot in use) waits beyond the arm end and enters when there is room; that wait counts in its
+    control delay (:mod:`envs.traffic`). The default runs the default junction at HCM level of
+    service C-D; ``TrafficConfig.preset("peak")`` saturates it."""
+    minor_road_demand_factor: float = 0.5
+    """At a priority (unsignalized) junction, the minor arms' demand per lane is this fraction of
+    ``vehicle_demand_vphpl`` (minor roads carry less traffic; the major road keeps the full demand)."""
     pedestrian_rate_per_arm: float = 0.06
+    """Mean pedestrian arrivals per second at each arm end (Poisson)."""
     class_mix: tuple[float, float, float] = (0.75, 0.15, 0.10)
     """Weights of car, van, truck."""
     turn_weights: tuple[float, float, float] = (1.0, 1.0, 1.0)
@@ -247,14 +302,31 @@ class TrafficConfig(ConfigBase):
     def __post_init__(self) -> None:
         self._int_range("max_vehicles", 1, 256)
         self._int_range("max_pedestrians", 0, 256)
-        self._nonneg("vehicle_rate_per_arm", "pedestrian_rate_per_arm", "warmup_s")
+        self._nonneg("vehicle_demand_vphpl", "pedestrian_rate_per_arm", "warmup_s")
         self._weights("class_mix", 3)
         self._weights("turn_weights", 3)
         self._weights("style_weights", 3)
         self._range("speed_noise", 0.0, 0.3)
+        self._range("minor_road_demand_factor", 0.0, 1.0)
         self._pair("pedestrian_speed_range_mps", lo=0.3)
         self._pair("hesitation_range_s")
         self._range("jaywalk_probability", 0.0, 1.0)
+
+
+    @classmethod
+    def preset(cls, name: str, **overrides: Any) -> TrafficConfig:
+        """A named traffic setting (:data:`TRAFFIC_PRESETS`), with some fields changed."""
+        if name not in TRAFFIC_PRESETS:
+            raise ValueError(f"unknown traffic preset {name!r}; presets: {', '.join(TRAFFIC_PRESETS)}")
+        return cls.from_dict({**TRAFFIC_PRESETS[name], **overrides})
+
+
+#: Named traffic settings. ``default``: busy but unsaturated (HCM LOS C-D on the default junction);
+#: ``peak``: past capacity, queues that grow through the hour (LOS F).
+TRAFFIC_PRESETS: dict[str, dict[str, Any]] = {
+    "default": {},
+    "peak": {"vehicle_demand_vphpl": 300.0, "pedestrian_rate_per_arm": 0.1},
+}
 
 
 @dataclass(frozen=True)

@@ -518,15 +518,26 @@ def sample_layout(rng: np.random.Generator, signalized: bool | None = None) -> L
         if gaps.min() >= 62 and gaps.max() <= 188:
             break
     main = int(rng.integers(1, 4))
-    lanes = tuple(int(min(3, max(1, main + rng.integers(-1, 1)))) for _ in range(num_arms))
+    lanes = [int(min(3, max(1, main + rng.integers(-1, 1)))) for _ in range(num_arms)]
+    lights = bool(rng.random() < 0.6) if signalized is None else signalized
+    if not lights:
+        # as on real roads, junctions of multi-lane arterials get signals; a priority junction's
+        # major road has at most 2 lanes and its minor arms no more than the major road
+        lanes = [min(x, 2) for x in lanes]
+        # (arms are numbered by angle, and lanes_per_direction follows that numbering)
+        pairs = LayoutConfig(num_arms=num_arms, arm_angles_deg=tuple(float(x) for x in base)).opposite_pairs
+        if pairs:
+            major = pairs[0]  # the pair Layout takes as the major road: the most nearly opposite
+            top = max(lanes[m] for m in major)
+            lanes = [x if i in major else min(x, top) for i, x in enumerate(lanes)]
     return LayoutConfig(
         num_arms=num_arms,
         arm_angles_deg=tuple(float(x) for x in base),
-        lanes_per_direction=lanes,
+        lanes_per_direction=tuple(lanes),
         lane_width_m=float(rng.uniform(3.2, 3.8)),
         arm_length_m=float(rng.uniform(50, 70)),
         sidewalk_width_m=float(rng.uniform(2.5, 4.0)),
         crosswalk_width_m=float(rng.uniform(3.0, 4.5)),
-        signalized=bool(rng.random() < 0.6) if signalized is None else signalized,
+        signalized=lights,
         speed_limit_mps=float(rng.uniform(9.0, 13.9)),
     )

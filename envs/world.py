@@ -26,6 +26,7 @@ Behaviour:
 from __future__ import annotations
 
 import bisect
+import collections
 import math
 from typing import Any
 
@@ -43,7 +44,7 @@ from .config import (
     WorldConfig,
 )
 from .geometry import world_to_target
-from .layout import Layout, sample_layout
+from .layout import LEFT, Layout, sample_layout
 from .raster import CHANNELS as RASTER_CHANNELS
 from .signals import PED_WALK, VEH_GREEN, VEH_YELLOW, SignalPlan
 
@@ -52,6 +53,8 @@ __all__ = ["World", "STATE_FIELDS"]
 STATE_FIELDS = ("x", "y", "v", "a", "yaw_rate")
 COLL_VEHICLE, COLL_PEDESTRIAN = 1, 2
 B_MAX = 8.0  # hard braking limit, m/s^2
+STANDING_MPS = 0.5  # a vehicle slower than this is standing (traffic statistics)
+MAX_WAITING_PER_LANE = 200  # arrivals beyond this many waiting to enter a lane are turned away (counted)
 STEER_MAX = 0.6  # rad
 PED_SAFE_DECEL = 2.5  # a pedestrian steps out only if approaching vehicles can stop at this decel
 
@@ -196,26 +199,38 @@ def _vehicle_decide(dt, signalized, veh_sig, active, s, speed, length, external,
             lead_c[i] = -INF
     # junction access
     to_line = np.empty(V)
+    sig_go = np.zeros(V, np.bool_)  # its signal lets it enter now (signalized only)
     decide = np.zeros(V, np.bool_)
     n_decide = 0
     for i in range(V):
         to_line[i] = stopline[i] - (s[i] + 0.5 * length[i])
         if active[i] and external[i] and to_line[i] < 0.0:
             committed[i] = True  # an external vehicle holds the junction once past its stop line
-        if active[i] and not committed[i] and not external[i] and to_line[i] < 15.0:
-            v = speed[i]
+        if not active[i]:
+            continue
+        v = speed[i]
+        if signalized:
+            sg = veh_sig[arm[i]]
+            can_stop = to_line[i] > v * v / (2.0 * b_comf[i]) - 0.5
+            # permitted left turners (rank 0) that waited at the line for a gap may clear at yellow
+            sig_go[i] = sg == VEH_GREEN or (sg == VEH_YELLOW and (not can_stop or (rank[i] == 0 and stopped[i])))
+            if committed[i] and not external[i] and to_line[i] > 0.0 and not sig_go[i] and can_stop:
+                committed[i] = False  # the light changed before it reached the line: stop after all
+        if external[i]:
+            continue
+        if not committed[i] and to_line[i] < 15.0:
             if to_line[i] < 3.0 and v < 0.5:
                 stopped[i] = True
             if v < 1.0:
                 wait_s[i] += dt
+            # only the first vehicle of a queue may take the junction: one that commits behind a
+            # leader still waiting at the line would hold its conflict zones while it cannot move,
+            # and two such vehicles on crossing routes lock each other out for good
+            j = lead[i]
+            head = j == i or committed[j]
             # look ahead by one decision period so a grant is never too late to use
-            if to_line[i] < v * v / (2.0 * b_comf[i]) + 8.0 + v * dt:
-                if signalized:
-                    sg = veh_sig[arm[i]]
-                    can_stop = to_line[i] > v * v / (2.0 * b_comf[i]) - 0.5
-                    ok = sg == VEH_GREEN or (sg == VEH_YELLOW and not can_stop)
-                else:
-                    ok = major[i] or stopped[i]
+            if head and to_line[i] < v * v / (2.0 * b_comf[i]) + 8.0 + v * dt:
+                ok = sig_go[i] if signalized else (major[i] or stopped[i])
                 if ok:
                     decide[i] = True
                     n_decide += 1
@@ -223,7 +238,7 @@ def _vehicle_decide(dt, signalized, veh_sig, active, s, speed, length, external,
         cand = decide.copy()
         key = np.empty(V)
         for i in range(V):
-            key[i] = wait_s[i] * 10.0 - i * 1e-3 + (0.0 if signalized else rank[i] * 1e6)
+            key[i] = wait_s[i] * 10.0 - i * 1e-3 + rank[i] * 1e6
             if not decide[i]:
                 continue
             for j in range(V):
@@ -232,7 +247,9 @@ def _vehicle_decide(dt, signalized, veh_sig, active, s, speed, length, external,
                 if committed[j] and s[j] - 0.5 * length[j] < zout[i, j]:
                     cand[i] = False  # j holds a conflict zone
                     break
-                if not signalized and not committed[j] and rank[j] > rank[i]:
+                # yield to j if it has priority (the major road; at a signal, oncoming traffic
+                # over a permitted left turn), may enter, and arrives within the accepted gap
+                if not committed[j] and rank[j] > rank[i] and (sig_go[j] or not signalized):
                     t_zone = (zin[i, j] - (s[j] + 0.5 * length[j])) / max(speed[j], 0.5)
                     if t_zone > -1.0 and t_zone < gap_accept[i]:
                         cand[i] = False  # a vehicle with priority arrives within the accepted gap
@@ -385,6 +402,9 @@ class World:
         self.stopped_at_line = np.zeros(V, bool)
         self.wait_s = np.zeros(V, f)
         self.external = np.zeros(V, bool)  # controlled from outside (a learning agent)
+        self._t_arrive = np.zeros(V, f)  # when the vehicle arrived (it may have waited to enter)
+        self._t_free = np.zeros(V, f)  # its free-flow travel time from where it entered
+        self._s_enter = np.zeros(V, f)  # where it entered its route
         self.ext_auto_steer = np.zeros(V, bool)  # external acceleration, scripted path-tracking steering
         self.ext_accel = np.zeros(V, f)
         self.ext_steer = np.zeros(V, f)
@@ -548,12 +568,18 @@ class World:
         self._next_control = 0
         self._next_decide = 0
         k = len(L.arms)
-        rates = np.concatenate((np.full(k, cfg.traffic.vehicle_rate_per_arm),
+        veh_rate = np.asarray(L.config.lanes) * (cfg.traffic.vehicle_demand_vphpl / 3600.0)
+        if not L.config.signalized:
+            veh_rate[~np.isin(np.arange(k), L.major_arms)] *= cfg.traffic.minor_road_demand_factor
+        rates = np.concatenate((veh_rate,
                                 np.full(k, cfg.traffic.pedestrian_rate_per_arm if self.P else 0.0)))
         self._arrival_p = 1.0 - np.exp(-rates * self._decide_dt)
         self.time = 0.0
         self.step_count = 0
         self._next_id = 0
+        self._waiting: dict[int, collections.deque] = {int(x): collections.deque() for x in np.unique(self._route_lane)}
+        self._n_waiting = 0
+        self.traffic_counts = self._zero_counts()
         self.contacts: list[tuple] = []
         self._touching.clear()
         self.committed[:] = False
@@ -579,6 +605,30 @@ class World:
             self._step_once()
         self.contacts.clear()
         self.collided[:] = False
+        self.traffic_counts = self._zero_counts()  # traffic is measured from the end of the warm-up
+
+    def _zero_counts(self) -> dict[str, Any]:
+        k = len(self.layout.arms)
+        return {"trips": np.zeros((k, 3), np.int64), "delay_s": np.zeros((k, 3)), "arrivals": 0, "turned_away": 0,
+                "vehicle_samples": 0, "standing_samples": 0, "samples": 0, "start_time": self.time}
+
+    @property
+    def waiting_vehicles(self) -> int:
+        """Vehicles that arrived and wait beyond an arm end for room to enter."""
+        return self._n_waiting
+
+    def delay_so_far(self) -> np.ndarray:
+        """Control delay accrued until now by every scripted vehicle that has not completed its route:
+        those in the world (time since arrival less the free-flow time of the distance covered) and
+        those waiting to enter (time since arrival). A saturated junction's completed trips alone
+        would understate its delay: the vehicles stuck in its queues have not finished."""
+        V = self.V
+        out = [self.time - q[0] for lane in self._waiting.values() for q in lane]
+        for i in np.flatnonzero(self.active[:V] & ~self.external):
+            span = max(self._s_end[i] - self._s_enter[i], 1e-9)
+            done = min(max((self.s[i] - self._s_enter[i]) / span, 0.0), 1.0)
+            out.append((self.time - self._t_arrive[i]) - self._t_free[i] * done)
+        return np.asarray(out, np.float64)
 
     def _prepare_layout_arrays(self) -> None:
         L = self.layout
@@ -607,6 +657,14 @@ class World:
         self._ped_sig_ext = np.zeros(len(L.arms) + 1, np.uint8)
         self._no_cross = np.zeros(self._n_cross + 1, bool)
         self._signalized = L.config.signalized
+        # priority ranks of the routes (higher goes first; a lower rank yields by gap acceptance):
+        # the major road's at a priority junction; at a signal, permitted left turns (0: their arm
+        # shares its phase with the opposite arm) yield to all other movements (1)
+        if self._signalized:
+            shared = np.array([len(g) > 1 for a in range(len(L.arms)) for g in L.config.phase_groups if a in g])
+            self._route_rank = np.where((L.route_turn == LEFT) & shared[L.route_entry_arm], 0, 1)
+        else:
+            self._route_rank = L.route_rank
         self._occupied = self._no_cross
         self._cross_sig_arm = np.where(L.cross_drawn, L.cross_arm, -1)
         tc = self.config.traffic
@@ -624,9 +682,11 @@ class World:
     def _park_body(self, i: int) -> None:
         b = self.bodies[i]
         b.position = tuple(self._park[i])
+        b.angle = 0.0
         b.velocity = (0.0, 0.0)
         b.angular_velocity = 0.0
         self.pos[i] = self._park[i]
+        self.heading[i] = 0.0
         self._vel_rec[i] = 0.0
 
     def _despawn(self, i: int) -> None:
@@ -645,6 +705,7 @@ class World:
         V = self.V
         if i < V:
             self._base[i] = 0
+            self.cls[i] = 0
             self.a_max[i], self.v_des[i], self._k_head[i] = 0.0, 1.0, 0.0
             self._steer_c[i] = self._veh_act_f[i] = 0.0
             self.lat_err[i] = 0.0
@@ -677,17 +738,19 @@ class World:
         return self._next_id - 1
 
     def _arrivals(self) -> None:
-        """Poisson arrivals at every arm end for one decision period (one random draw)."""
+        """Poisson arrivals at every arm end for one decision period (one random draw), then the
+        vehicles waiting to enter (see :meth:`_enter_waiting`)."""
         u = self.rng.random(self._arrival_p.shape[0])
         hit = u < self._arrival_p
-        if not hit.any():
-            return
-        k = len(self.layout.arms)
-        for j in np.flatnonzero(hit):
-            if j < k:
-                self._arrive_vehicle(int(j))
-            else:
-                self._arrive_pedestrian(int(j - k))
+        if hit.any():
+            k = len(self.layout.arms)
+            for j in np.flatnonzero(hit):
+                if j < k:
+                    self._arrive_vehicle(int(j))
+                else:
+                    self._arrive_pedestrian(int(j - k))
+        if self._n_waiting:
+            self._enter_waiting()
 
     def _arrive_vehicle(self, a: int) -> None:
         u = self.rng.random(4).tolist()
@@ -697,7 +760,27 @@ class World:
         style = min(bisect.bisect_right(self._style_cdf, u[2]), 2)
         # desired-speed noise: uniform with standard deviation speed_noise
         noise = self.config.traffic.speed_noise * math.sqrt(3.0) * (2.0 * u[3] - 1.0)
-        self.spawn_vehicle(route, cls=c, style=style, speed_noise=noise)
+        self.traffic_counts["arrivals"] += 1
+        q = self._waiting[int(self._route_lane[route])]
+        if len(q) >= MAX_WAITING_PER_LANE:
+            self.traffic_counts["turned_away"] += 1
+            return
+        q.append((self.time, route, c, style, noise))
+        self._n_waiting += 1
+
+    def _enter_waiting(self) -> None:
+        """Vehicles that arrived while their lane's entry was occupied (or every slot in use) wait
+        beyond the arm end, first come first served per lane, and enter as soon as there is room;
+        their wait counts in their control delay (the queue is part of the junction's)."""
+        for q in self._waiting.values():
+            while q:
+                t0, route, c, style, noise = q[0]
+                i = self.spawn_vehicle(route, cls=c, style=style, speed_noise=noise)
+                if i < 0:
+                    break
+                q.popleft()
+                self._n_waiting -= 1
+                self._t_arrive[i] = t0
 
     def spawn_vehicle(self, route: int, cls: int = 0, style: int = 1, speed_noise: float = 0.0,
                       s: float | None = None, speed: float | None = None, external: bool = False,
@@ -773,6 +856,9 @@ class World:
         self._steer_c[i] = math.tan(STEER_MAX) / (0.6 * length)
         self._veh_act_f[i] = 1.0
         self._s_end[i] = L.veh.length[route] + length / 2
+        self._t_arrive[i] = self.time
+        self._t_free[i] = self._free_flow_time(i, route, s_c)
+        self._s_enter[i] = s_c
         if self._shape_class[i] != cls:
             self._reshape(i, cls)
         return i
@@ -822,7 +908,7 @@ class World:
         self._v_lane[i] = self._route_lane[route]
         self._v_arm[i] = L.route_entry_arm[route]
         self._v_major[i] = L.route_major[route]
-        self._v_rank[i] = L.route_rank[route]
+        self._v_rank[i] = self._route_rank[route]
 
     def _set_agent(self, i, path, s, v, cls, length, width) -> None:
         table = self.layout.veh if i < self.V else self.layout.ped
@@ -905,6 +991,8 @@ class World:
             done = self.s > self._s_end
             if done.any():
                 for i in np.flatnonzero(done):
+                    if i < self.V and not self.external[i]:
+                        self._count_trip(int(i))
                     self._despawn(int(i))
             pb.set_space_bodies(self.space, self._vel_flags, self._vel_buf)
         # pymunk keeps a kinematic body's velocity until it is set again
@@ -921,6 +1009,24 @@ class World:
         self.step_count = k + 1
         if self.step_count % cfg.steps_per_sample == 0:
             self._record_sample()
+
+    def _count_trip(self, i: int) -> None:
+        """A scripted vehicle completed its route: add its control delay (travel time from its
+        arrival, waiting beyond the arm end included, less its free-flow time) to the counters."""
+        L, c = self.layout, self.traffic_counts
+        r = int(self.path[i])
+        a, t = int(L.route_entry_arm[r]), int(L.route_turn[r])
+        c["trips"][a, t] += 1
+        c["delay_s"][a, t] += (self.time - self._t_arrive[i]) - self._t_free[i]
+
+    def _free_flow_time(self, i: int, route: int, s_from: float) -> float:
+        """Seconds vehicle ``i`` needs from ``s_from`` to the end of ``route`` at its desired speed,
+        slowed only by the curves (its lateral-acceleration budget): the HCM free-flow reference."""
+        t = self._tab
+        k0 = min(int(s_from / t.ds), t.S - 1)
+        k1 = min(int(math.ceil(self._s_end[i] / t.ds)), t.S)
+        vc = t.vcurve[route * t.S + k0 : route * t.S + k1]
+        return float(np.sum(t.ds / np.minimum(self.v_des[i], vc * self._sqrt_lat[i])))
 
     # ------------------------------------------------------------------------------------------
     # decision layer: leaders, stop points, junction access, pedestrians stepping out, arrivals
@@ -983,6 +1089,11 @@ class World:
     # ------------------------------------------------------------------------------------------
     # histories
     def _record_sample(self) -> None:
+        V, c = self.V, self.traffic_counts
+        scripted = self.active[:V] & ~self.external
+        c["vehicle_samples"] += int(scripted.sum())
+        c["standing_samples"] += int((scripted & (self.speed[:V] < STANDING_MPS)).sum())
+        c["samples"] += 1
         H = self.hist_xy.shape[0]
         self.hist_ptr = k = (self.hist_ptr + 1) % H
         self.hist_xy[k] = self.pos

@@ -23,6 +23,12 @@ def _simulate(args: argparse.Namespace) -> int:
         raise SystemExit("--config must be a JSON object of WorldConfig fields")
     if args.random_layout:
         overrides["random_layout"] = True
+    if args.traffic:
+        from envs.config import TrafficConfig
+
+        if "traffic" in overrides:
+            raise SystemExit("give the traffic either with --traffic or inside --config, not both")
+        overrides["traffic"] = TrafficConfig.preset(args.traffic)
     cfg = WorldConfig.from_dict(overrides)
     world = World(cfg, seed=args.seed)
     renderer = FrameRenderer(world, meters_per_pixel=args.meters_per_pixel)
@@ -43,10 +49,23 @@ def _simulate(args: argparse.Namespace) -> int:
     if args.picture:
         write_png(args.picture, renderer.render())
         print(f"wrote {args.picture}")
+    from envs.traffic import traffic_report
+
     L = world.layout.config
+    control = f"signalized ({L.signal_plan_resolved})" if L.signalized else "priority rules"
     print(f"layout: {L.num_arms} arms at {[round(a) for a in L.arm_angles_deg]} deg, lanes {L.lanes}, "
-          f"{'signalized' if L.signalized else 'priority rules'}; agents spawned: {world._next_id}, "
-          f"contacts: {len(world.contacts)}")
+          f"{control}; agents spawned: {world._next_id}, contacts: {len(world.contacts)}")
+    rep = traffic_report(world)
+    print(f"traffic over {rep.duration_s:.0f} s: {rep.summary()}")
+    if rep.duration_s < 300:
+        print("  (a short run: control delay and level of service settle over 300 s or more, e.g. --seconds 600)")
+    if args.traffic_json:
+        from pathlib import Path
+
+        from .datagen import _atomic_write_bytes
+
+        _atomic_write_bytes(Path(args.traffic_json), (json.dumps(rep.to_dict(), indent=2) + "\n").encode())
+        print(f"wrote {args.traffic_json}")
     return 0
 
 
@@ -83,6 +102,17 @@ def _dataset_stats(args: argparse.Namespace) -> int:
               f"({sel['dropped'] / max(sel['candidates'], 1):.0%})")
         print(f"{'':12s} speed m/s p5/p50/p95 {[round(x, 2) for x in v['speed_mps']['p5_p50_p95']]}; "
               f"curvature 1/m p5/p50/p95 {[round(x, 4) for x in v['curvature_per_m']['p5_p50_p95']]}")
+    if args.traffic_layouts > 0:
+        from .datagen import load_manifest
+        from .stats import dataset_traffic
+
+        tr = dataset_traffic(load_manifest(args.dir), layouts=args.traffic_layouts)
+        print(f"traffic of its world on {tr['layouts']} seen layouts ({tr['duration_s']:.0f} simulated s each): "
+              f"median control delay {tr['median_delay_s']:.1f} s/veh, LOS {'/'.join(tr['los'])}, "
+              f"{tr['standing_share']:.0%} of vehicles standing")
+        for line in tr["summaries"]:
+            print(f"  {line}")
+        st["traffic"] = tr
     fig = Path(args.figure) if args.figure else Path(args.dir) / "stats.png"
     write_figure(st, fig)
     print(f"wrote {fig}")
@@ -149,6 +179,8 @@ def _evaluate(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from envs.config import TRAFFIC_PRESETS
+
     p = argparse.ArgumentParser(prog="jam", description="intersection-jam: simulator and MHA-JAM predictor")
     sub = p.add_subparsers(dest="command", required=True)
     s = sub.add_parser("simulate", help="simulate an episode and record a top-down video and/or picture")
@@ -160,6 +192,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--random-layout", action="store_true", help="draw the junction layout from the seed")
     s.add_argument("--meters-per-pixel", type=float, default=0.25)
     s.add_argument("--config", help='JSON object of WorldConfig fields, e.g. \'{"traffic": {"max_vehicles": 30}}\'')
+    s.add_argument("--traffic", choices=tuple(TRAFFIC_PRESETS), help="a traffic preset (default: the config's)")
+    s.add_argument("--traffic-json", help="write the traffic figures (throughput, delay, LOS, ...) to this JSON file")
     s.add_argument("--quiet", action="store_true")
     s.set_defaults(func=_simulate)
     g = sub.add_parser("generate", help="generate a prediction dataset from rollouts (resumable)")
@@ -176,6 +210,9 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("dir")
     st.add_argument("--figure", help="PNG to write (default: DIR/stats.png)")
     st.add_argument("--json", action="store_true", help="also print the statistics as JSON")
+    st.add_argument("--traffic-layouts", type=int, default=4, metavar="N",
+                    help="also simulate the dataset's world on its first N seen layouts and report the traffic "
+                    "(throughput, control delay, level of service, share standing); 0: skip (default 4)")
     st.set_defaults(func=_dataset_stats)
     t = sub.add_parser("train", help="train a predictor (MTP, Multipath, CoverNet, ...) on a generated dataset")
     t.add_argument("--data", required=True, help="dataset folder (from `jam generate`)")

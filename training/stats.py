@@ -34,6 +34,24 @@ def describe_rule(sel: dict[str, Any]) -> str:
     return f"{sel['rule']} (every agent with a full history and future)"
 
 
+def dataset_traffic(manifest: dict[str, Any], layouts: int = 4, duration_s: float = 300.0) -> dict[str, Any]:
+    """The traffic its episodes were made of: the dataset's world run on its first ``layouts`` seen
+    layouts for ``duration_s`` each (:func:`envs.traffic.measure_traffic`): per layout the HCM
+    figures, and over them the median control delay and the mean share of vehicles standing."""
+    from envs.traffic import measure_traffic
+
+    from .datagen import DatasetConfig, layout_pools
+
+    cfg = DatasetConfig.from_dict(manifest["config"])
+    seen, _ = layout_pools(cfg)
+    reps = [measure_traffic(cfg.world.replace(layout=lay), seed=i, duration_s=duration_s)
+            for i, lay in enumerate(seen[:layouts])]
+    return {"layouts": len(reps), "duration_s": duration_s, "per_layout": [r.to_dict() for r in reps],
+            "median_delay_s": float(np.median([r.mean_delay_s for r in reps])),
+            "standing_share": float(np.mean([r.standing_share for r in reps])),
+            "los": [r.los for r in reps], "summaries": [r.summary() for r in reps]}
+
+
 def dataset_stats(root: str | os.PathLike) -> dict[str, Any]:
     out: dict[str, Any] = {}
     for s in SPLITS:

@@ -43,12 +43,17 @@ class ConfigBase:
     """Shared helpers: checked construction from dicts, and conversion back."""
 
     _nested: ClassVar[dict[str, type]] = {}
+    #: fields that existed once: key -> why it went (a config that sets one is refused with this)
+    _removed: ClassVar[dict[str, str]] = {}
 
     @classmethod
     def from_dict(cls, data: dict[str, Any] | None = None, **overrides: Any):
         """Build from a (possibly nested) dict; unknown keys raise ``ValueError``."""
         merged = dict(data or {})
         merged.update(overrides)
+        for k in merged:
+            if k in cls._removed:
+                raise ValueError(f"{cls.__name__}.{k}: {cls._removed[k]}")
         names = [f.name for f in dataclasses.fields(cls)]
         unknown = [k for k in merged if k not in names]
         if unknown:

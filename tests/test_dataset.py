@@ -21,6 +21,7 @@ from training.datagen import (
     preset_config,
 )
 from training.dataset import PredictionDataset, collate
+from training.train import train_config
 
 TINY = {"split_sizes": (120, 40, 40, 40), "episodes_per_shard": 1, "episode_s": 12.0,
         "world": {"traffic": {"warmup_s": 20.0}}}
@@ -244,10 +245,14 @@ def test_flip_augmentation_is_removed_with_a_reason(tiny):
     _, root, _ = tiny
     with pytest.raises(ValueError, match="augment_flip was removed: mirroring a keep-right world gives keep-left"):
         PredictionDataset(root, "train", augment_flip=True)
+    with pytest.raises(ValueError, match="augment_flip was removed"):
+        PredictionDataset(root, "train", augment_flip=False)  # the keyword itself is gone
+    with pytest.raises(TypeError, match="flip_lr"):
+        PredictionDataset(root, "train", flip_lr=True)
+    with pytest.raises(ValueError, match="TrainConfig.augment_flip: augment_flip was removed"):
+        train_config("default", augment_flip=False)
     ds = PredictionDataset(root, "train", with_raster=False)
     x0 = ds.__getitems__(list(range(len(ds))))["future"]
-    ds.set_epoch(3)  # no item depends on the epoch any more
-    assert ds.__getitems__(list(range(len(ds))))["future"].equal(x0)
     assert x0.equal(torch.from_numpy(ds.inst["future"]))  # as stored: nothing mirrored
 
 

@@ -7,6 +7,7 @@ import json
 import os
 import zipfile
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -40,16 +41,16 @@ class PredictionDataset(torch.utils.data.Dataset):
 
     There is no augmentation. ``augment_flip`` (a left/right mirror) was removed: mirroring a
     keep-right world gives keep-left traffic, a sample this world cannot produce (and the mirror also
-    left the lane-direction codes and the maneuver labels unmirrored). Passing ``augment_flip=True``
-    is an error; ``augment_flip=False`` and ``seed`` are accepted, and do nothing, only until the
-    training loop stops passing them.
+    left the lane-direction codes and the maneuver labels unmirrored); passing it is an error.
     """
 
     def __init__(self, root: str | os.PathLike, split: str, *, raster: RasterConfig | dict | None = None,
                  grid: tuple[int, int] = (28, 28), verify: bool = True, with_raster: bool = True,
-                 augment_flip: bool = False, seed: int = 0):
-        if augment_flip is not False:
-            raise ValueError(FLIP_REMOVED)
+                 **removed: Any):
+        if "augment_flip" in removed:
+            raise ValueError(f"PredictionDataset: {FLIP_REMOVED}")
+        if removed:
+            raise TypeError(f"PredictionDataset() got unexpected keyword argument(s): {', '.join(removed)}")
         if split not in SPLITS:
             raise ValueError(f"split {split!r} does not exist; splits: {', '.join(SPLITS)}")
         self.root = Path(root)
@@ -67,7 +68,6 @@ class PredictionDataset(torch.utils.data.Dataset):
             raise ValueError(f"grid must be two positive integers (M, N), got {grid!r}")
         self.grid = tuple(grid)
         self.with_raster = with_raster
-        self.epoch = 0
         self._load(man["splits"][split], split, verify)
         self._rasterizers: dict[int, Rasterizer] = {}
         self._by_layout: dict[LayoutConfig, Rasterizer] = {}
@@ -142,11 +142,6 @@ class PredictionDataset(torch.utils.data.Dataset):
             seen.add(key)
             narm = len(self.layouts[ep].arm_angles_deg)
             self._rasterizer(ep).set_signals(tr["vsig"][k, :narm], tr["psig"][k, :narm])
-
-    def set_epoch(self, epoch: int) -> None:
-        """Record the epoch (the training loop calls this as it does a sampler's). No item depends on
-        it: the dataset has no random augmentation."""
-        self.epoch = int(epoch)
 
     def __len__(self) -> int:
         return len(self.sample_index)

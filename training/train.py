@@ -25,7 +25,7 @@ import platform
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 import torch
@@ -35,7 +35,7 @@ from predictor.metrics import per_instance_topk
 from predictor.registry import MODELS, build_model, model_config
 
 from .datagen import _atomic_write_bytes, load_manifest
-from .dataset import PredictionDataset, collate
+from .dataset import FLIP_REMOVED, PredictionDataset, collate
 
 __all__ = ["TrainConfig", "TRAIN_PRESETS", "train_config", "train", "load_checkpoint", "load_run", "CheckpointError",
            "CHECKPOINT_FORMAT", "VAL_KS", "RESUMABLE_CHANGES", "dataset_fingerprint"]
@@ -54,6 +54,8 @@ class CheckpointError(ValueError):
 @dataclass(frozen=True)
 class TrainConfig(ConfigBase):
     """How a predictor is trained (the model's own config is separate: ``model``)."""
+
+    _removed: ClassVar[dict[str, str]] = {"augment_flip": FLIP_REMOVED}
 
     model: dict = field(default_factory=dict)
     """Fields of the model's config (e.g. ``{"modes": 16, "backbone": {"kind": "resnet50"}}``)."""
@@ -80,8 +82,6 @@ class TrainConfig(ConfigBase):
     raster: dict = field(default_factory=dict)
     """RasterConfig fields merged over the dataset's raster config (e.g. ``{"meters_per_pixel": 0.1}``
     keeps the dataset's extents)."""
-    augment_flip: bool = False
-    """Mirror training instances left/right with probability 0.5."""
     max_train_batches: int = 0
     """Per epoch, at most this many batches (0: the whole split); for quick runs."""
     max_val_batches: int = 0
@@ -113,7 +113,7 @@ class TrainConfig(ConfigBase):
             _fail(cn, "select_metric", f"{self.select_metric!r} is not one of val_loss, {', '.join(_metric_names())}")
         if self.schedule != "step" and self.step_epochs != 10:
             _fail(cn, "step_epochs", f"applies to schedule 'step' only (schedule is {self.schedule!r})")
-        for n in ("augment_flip", "channels_last", "bf16"):
+        for n in ("channels_last", "bf16"):
             if not isinstance(getattr(self, n), bool):
                 _fail(cn, n, f"must be true or false, got {getattr(self, n)!r}")
 
@@ -262,7 +262,7 @@ def dataset_fingerprint(manifest: dict[str, Any]) -> str:
     import hashlib
 
     shards = {s: {k: sh["sha256"] for k, sh in sp["shards"].items()} for s, sp in manifest["splits"].items()}
-    blob = json.dumps({"config": manifest["config"], "schema": manifest.get("schema"), "shards": shards},
+    blob = json.dumps({"config": manifest["config"], "schema": manifest.get("schema_version"), "shards": shards},
                       sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()
 
@@ -270,7 +270,7 @@ def dataset_fingerprint(manifest: dict[str, Any]) -> str:
 def _data_identity(ds: PredictionDataset) -> dict[str, Any]:
     m = ds.manifest
     return {"fingerprint": dataset_fingerprint(m), "root": str(ds.root.resolve()), "preset": m["config"].get("preset"),
-            "schema": m.get("schema"), "raster": ds.raster_config.to_dict(), "history_steps": int(ds.T),
+            "schema": m.get("schema_version"), "raster": ds.raster_config.to_dict(), "history_steps": int(ds.T),
             "future_steps": int(ds.inst["future"].shape[1]), "history_hz": m["config"]["world"]["history_hz"]}
 
 
@@ -395,7 +395,7 @@ def train(data: str | os.PathLike, model_name: str, config: TrainConfig, out: st
     elif (out / "last.pt").exists():
         raise ValueError(f"{out} holds a run already (last.pt); pass --resume to continue it or choose another --out")
     raster = _raster_config(data, config.raster)
-    train_ds = PredictionDataset(data, "train", raster=raster, augment_flip=config.augment_flip, seed=config.seed)
+    train_ds = PredictionDataset(data, "train", raster=raster)
     val_ds = PredictionDataset(data, "val", raster=raster, verify=False)
     ident = _data_identity(train_ds)
     if ck is not None:
@@ -437,8 +437,7 @@ def train(data: str | os.PathLike, model_name: str, config: TrainConfig, out: st
     # checkpoint) advances the same whatever num_workers is: a resume may change it
     loader_kw = {"num_workers": config.num_workers, "collate_fn": collate, "pin_memory": dev.type == "cuda",
                  "generator": torch.Generator().manual_seed(config.seed),
-                 # augmentation draws per epoch (set_epoch): workers must be forked again each epoch
-                 "persistent_workers": config.num_workers > 0 and not config.augment_flip}
+                 "persistent_workers": config.num_workers > 0}
     train_dl = torch.utils.data.DataLoader(train_ds, batch_size=config.batch_size, sampler=sampler, **loader_kw)
     val_idx = list(range(dist.rank, len(val_ds), dist.world))
     val_dl = torch.utils.data.DataLoader(torch.utils.data.Subset(val_ds, val_idx), batch_size=config.batch_size,
@@ -463,7 +462,6 @@ def train(data: str | os.PathLike, model_name: str, config: TrainConfig, out: st
             if config.patience and state["bad_epochs"] >= config.patience:
                 break
             sampler.set_epoch(epoch)
-            train_ds.set_epoch(epoch)
             ddp.train()
             bar = tqdm(total=steps_per_epoch, desc=f"{model_name} epoch {epoch + 1}/{config.epochs}", unit="batch",
                        disable=not (progress and dist.main), dynamic_ncols=True, leave=False)

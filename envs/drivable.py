@@ -31,7 +31,7 @@ from collections import OrderedDict
 import numpy as np
 
 from .config import LayoutConfig
-from .layout import Layout
+from .layout import Layout, cached_layout
 
 __all__ = ["DrivableArea", "drivable_area", "on_road", "path_offroad", "densify_paths", "DENSE_SPACING_M"]
 
@@ -83,7 +83,7 @@ class DrivableArea:
 
     def __init__(self, layout: Layout | LayoutConfig, cell_m: float = 0.5):
         if isinstance(layout, LayoutConfig):
-            layout = Layout(layout)
+            layout = cached_layout(layout)
         if not isinstance(layout, Layout):
             raise ValueError(f"layout must be an envs.layout.Layout or LayoutConfig, got {type(layout).__name__}")
         if not (isinstance(cell_m, (int, float)) and math.isfinite(cell_m) and cell_m > 0):

@@ -14,6 +14,7 @@ cross (conflict zones).
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -22,7 +23,7 @@ import numpy as np
 from .config import MAX_VEHICLE_WIDTH_M, VEHICLE_CLASSES, LayoutConfig
 from .geometry import chaikin, cubic_bezier, polyline_headings, resample_polyline, wrap_angle
 
-__all__ = ["Arm", "Layout", "PathTable", "sample_layout", "LEFT", "STRAIGHT", "RIGHT", "TURN_NAMES"]
+__all__ = ["Arm", "Layout", "PathTable", "cached_layout", "sample_layout", "LEFT", "STRAIGHT", "RIGHT", "TURN_NAMES"]
 
 LEFT, STRAIGHT, RIGHT = 0, 1, 2
 TURN_NAMES = ("left", "straight", "right")
@@ -502,6 +503,14 @@ class Layout:
     @property
     def routes_by_arm(self) -> list[np.ndarray]:
         return [np.flatnonzero(self.route_entry_arm == a.index) for a in self.arms]
+
+
+@functools.lru_cache(maxsize=128)
+def cached_layout(config: LayoutConfig) -> Layout:
+    """The :class:`Layout` of ``config``, built once per process (a build takes 0.1-0.7 s; worlds,
+    dataset generation and loaders meet the same few layouts again and again). Treat it as
+    read-only: it is shared."""
+    return Layout(config)
 
 
 def sample_layout(rng: np.random.Generator, signalized: bool | None = None) -> LayoutConfig:

@@ -44,7 +44,7 @@ from .config import (
     WorldConfig,
 )
 from .geometry import world_to_target
-from .layout import LEFT, Layout, sample_layout
+from .layout import LEFT, Layout, cached_layout, sample_layout
 from .raster import CHANNELS as RASTER_CHANNELS
 from .signals import PED_WALK, VEH_GREEN, VEH_YELLOW, SignalPlan
 
@@ -366,7 +366,6 @@ class World:
         self.A = self.V + self.P
         self.layout: Layout | None = None
         self._raster = None
-        self._layout_cache: dict[LayoutConfig, Layout] = {}
         self._alloc()
         self._build_space()
         self.reset(seed=seed)
@@ -484,7 +483,7 @@ class World:
         assert list(np.frombuffer(ids.int_buf(), dtype=np.uintp)) == [b.id for b in self.bodies]
 
     # pickling (vector-env workers, checkpoints): the pymunk space is rebuilt from the arrays
-    _UNPICKLED = ("space", "bodies", "shapes", "_vel_buf", "_pose_buf", "_raster", "_layout_cache", "_hist_cache",
+    _UNPICKLED = ("space", "bodies", "shapes", "_vel_buf", "_pose_buf", "_raster", "_hist_cache",
                   "_hist_key")
 
     def __getstate__(self) -> dict[str, Any]:
@@ -493,7 +492,6 @@ class World:
     def __setstate__(self, state: dict[str, Any]) -> None:
         self.__dict__.update(state)
         self._raster = None
-        self._layout_cache = {self.layout.config: self.layout}
         self._hist_key = None
         shape_class = self._shape_class.copy()
         self._build_space()
@@ -549,11 +547,7 @@ class World:
         else:
             lc = cfg.layout
         if self.layout is None or self.layout.config != lc:
-            if lc not in self._layout_cache:
-                if len(self._layout_cache) > 32:
-                    self._layout_cache.clear()
-                self._layout_cache[lc] = Layout(lc)
-            self.layout = self._layout_cache[lc]
+            self.layout = cached_layout(lc)
             self._raster = None
             self._prepare_layout_arrays()
         L = self.layout
@@ -772,7 +766,17 @@ class World:
         """Vehicles that arrived while their lane's entry was occupied (or every slot in use) wait
         beyond the arm end, first come first served per lane, and enter as soon as there is room;
         their wait counts in their control delay (the queue is part of the junction's)."""
-        for q in self._waiting.values():
+        V = self.V
+        if self.active[:V].all():
+            return
+        # the spawn's own first test, for every lane at once: is the entry clear?
+        rear = np.where(self.active[:V], self.s[:V] - self.length[:V] * 0.5, np.inf)
+        for lane, q in self._waiting.items():
+            if not q:
+                continue
+            near = rear[self._v_lane == lane]
+            if len(near) and near.min() < VEHICLE_CLASSES[q[0][2]][1] + 4.0:
+                continue
             while q:
                 t0, route, c, style, noise = q[0]
                 i = self.spawn_vehicle(route, cls=c, style=style, speed_noise=noise)
@@ -781,6 +785,8 @@ class World:
                 q.popleft()
                 self._n_waiting -= 1
                 self._t_arrive[i] = t0
+                if self.active[:V].all():
+                    return
 
     def spawn_vehicle(self, route: int, cls: int = 0, style: int = 1, speed_noise: float = 0.0,
                       s: float | None = None, speed: float | None = None, external: bool = False,

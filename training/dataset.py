@@ -13,7 +13,7 @@ import numpy as np
 import torch
 
 from envs.config import LayoutConfig, RasterConfig
-from envs.layout import Layout
+from envs.layout import cached_layout
 from envs.raster import Rasterizer
 
 from .datagen import SPLITS, ManifestError, _sha256, load_manifest
@@ -152,7 +152,7 @@ class PredictionDataset(torch.utils.data.Dataset):
             lay = self.layouts[ep]
             r = self._by_layout.get(lay)  # episodes share layouts: share rasterizers
             if r is None:
-                r = self._by_layout[lay] = Rasterizer(Layout(lay), self.raster_config)
+                r = self._by_layout[lay] = Rasterizer(cached_layout(lay), self.raster_config)
             self._rasterizers[ep] = r
         return r
 

@@ -10,7 +10,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from .config import VEHICLE_CLASSES, ConfigBase, TrafficConfig, WorldConfig, _fail
+from .config import VEHICLE_CLASSES, ConfigBase, WorldConfig, _fail
 from .layout import TURN_NAMES
 from .observations import build_observation, observation_space
 from .world import STEER_MAX, World
@@ -25,10 +25,9 @@ REWARD_TERMS = ("progress", "arrival", "collision", "offroad", "comfort")
 class IntersectionConfig(ConfigBase):
     """Configuration of :class:`IntersectionEnv` (every constructor keyword is one of these fields)."""
 
-    world: WorldConfig = field(default_factory=lambda: WorldConfig(traffic=TrafficConfig(max_vehicles=16,
-                                                                                         max_pedestrians=10)))
+    world: WorldConfig = field(default_factory=WorldConfig)
     """The simulator (layout, traffic, raster, rates); a dict is accepted (its missing fields take
-    :class:`WorldConfig`'s defaults; the env's default has at most 16 vehicles and 10 pedestrians)."""
+    :class:`WorldConfig`'s defaults). One vehicle slot per learning vehicle is kept free of traffic."""
     policy_hz: float = 2.0
     """Actions per simulated second; each action holds for 1 / policy_hz s of physics steps. The
     default matches the 2 Hz grid of the histories, so every observation is taken on a sample."""
@@ -70,6 +69,7 @@ class IntersectionConfig(ConfigBase):
         elif not isinstance(self.world, WorldConfig):
             _fail(cn, "world", f"must be a WorldConfig or a dict, got {type(self.world).__name__}")
         self._positive("policy_hz", "ego_start_distance_m", "max_episode_s", "arrival_distance_m")
+
         k = 1.0 / (self.policy_hz * self.world.dt)
         if abs(k - round(k)) > 1e-6 or round(k) < 1:
             _fail(cn, "policy_hz", f"1 / (policy_hz * world.dt) = {k:g} must be a whole number of physics steps")
@@ -85,6 +85,15 @@ class IntersectionConfig(ConfigBase):
         if self.ego_route not in ROUTES:
             _fail(cn, "ego_route", f"must be one of {ROUTES}, got {self.ego_route!r}")
         self._int_range("ego_class", 0, len(VEHICLE_CLASSES) - 1)
+        # the start lies on the ego's inbound lane, between the arm end and the stop line (random
+        # layouts draw arms of 50 m or more; the stop line lies a crosswalk and 1 m outside the mouth)
+        lay = self.world.layout
+        arm, crosswalk = (50.0, 4.5) if self.world.random_layout else (lay.arm_length_m, lay.crosswalk_width_m)
+        room = arm - crosswalk - 2.0 - VEHICLE_CLASSES[self.ego_class][1] / 2
+        if self.ego_start_distance_m > room:
+            _fail(cn, "ego_start_distance_m", f"{self.ego_start_distance_m:g} m does not fit on an inbound lane: its "
+                  f"stop line lies {room:.1f} m from where a vehicle can start (lower it, or lengthen "
+                  f"world.layout.arm_length_m)")
         self._nonneg("ego_start_speed_mps", "offroad_tolerance_m")
         self._int_range("max_agents", 1, 256)
         self._int_range("episodes_per_world", 1)
@@ -139,10 +148,11 @@ def show_frame(env, frame: np.ndarray) -> np.ndarray | None:
     return frame
 
 
-def fresh_world(world: World | None, cfg: WorldConfig, seed: int) -> World:
-    """``world`` reset with ``seed``, or a new world if there is none yet."""
+def fresh_world(world: World | None, cfg: WorldConfig, seed: int, learners: int = 1) -> World:
+    """``world`` reset with ``seed``, or a new world if there is none yet, keeping a vehicle slot
+    free for each of the ``learners``."""
     if world is None:
-        return World(cfg, seed=seed)
+        return World(cfg, seed=seed, reserved_slots=learners)
     world.reset(seed=seed)
     return world
 
@@ -184,18 +194,23 @@ class Learner:
         auto = cfg.action_mode == "discrete"
         length = VEHICLE_CLASSES[cfg.ego_class][1]
         for _ in range(60):
-            # turns in random order (each equally likely first), then the lanes offering that turn
+            # turns in random order (each equally likely first), then the lanes offering that turn;
+            # on each lane the start ``ego_start_distance_m`` before the stop line, else a queue may
+            # hold it: then further back, towards the arm end (deterministic for the rng's state)
             turns = rng.permutation(np.unique(L.route_turn[routes]))
             order = [r for t in turns for r in rng.permutation(routes[L.route_turn[routes] == t])]
             for r in order:
-                s = max(length / 2 + 1.0, float(L.route_s_stop[r]) - cfg.ego_start_distance_m)
-                slot = world.spawn_vehicle(int(r), cls=cfg.ego_class, s=s, speed=cfg.ego_start_speed_mps,
-                                           external=True, auto_steer=auto)
-                if slot >= 0:
-                    self._start(world, slot)
-                    return
-            world.step(world.config.steps_per_sample)  # the junction is full: let traffic move
-        raise RuntimeError("could not place the learning vehicle: every start position stayed occupied")
+                first = max(length / 2 + 1.0, float(L.route_s_stop[r]) - cfg.ego_start_distance_m)
+                for s in np.arange(first, length / 2 + 0.5, -8.0):
+                    slot = world.spawn_vehicle(int(r), cls=cfg.ego_class, s=float(s), speed=cfg.ego_start_speed_mps,
+                                               external=True, auto_steer=auto)
+                    if slot >= 0:
+                        self._start(world, slot)
+                        return
+            world.step(world.config.steps_per_sample)  # every lane is queued back to its end: let traffic move
+        raise RuntimeError("could not place the learning vehicle: every start position on every lane stayed "
+                           "occupied for 30 simulated s; lower world.traffic.vehicle_demand_vphpl (the junction is "
+                           "saturated) or, in the PettingZoo env, num_agents")
 
     def _start(self, world: World, slot: int) -> None:
         L = world.layout
@@ -331,7 +346,7 @@ class IntersectionEnv(gym.Env):
         super().reset(seed=seed)
         fresh = seed is not None or self.world is None or self._episodes >= self.config.episodes_per_world
         if fresh:
-            self.world = fresh_world(self.world, self.config.world, int(self.np_random.integers(2**31 - 1)))
+            self.world = fresh_world(self.world, self.config.world, int(self.np_random.integers(2**31 - 1)), 1)
             self._renderer = None
             self._episodes = 0
         self._episodes += 1

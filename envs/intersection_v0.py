@@ -81,7 +81,8 @@ class raw_env(ParallelEnv):  # noqa: N801  (PettingZoo's module convention)
     def reset(self, seed: int | None = None, options: dict | None = None):
         if seed is not None:
             self._rng = np.random.default_rng(seed)
-        self.world = fresh_world(self.world, self.config.world, int(self._rng.integers(2**31 - 1)))
+        self.world = fresh_world(self.world, self.config.world, int(self._rng.integers(2**31 - 1)),
+                                 self.config.num_agents)
         self._renderer = None
         for a in self.possible_agents:
             self._learners[a].spawn(self.world, self._rng, fresh=True)

@@ -351,9 +351,12 @@ class World:
     ----------
     config: a :class:`WorldConfig` (or a dict for :meth:`WorldConfig.from_dict`).
     seed: seed of the world's ``np.random.Generator``; :meth:`reset` may pass a new one.
+    reserved_slots: vehicle slots that only external vehicles (:meth:`spawn_vehicle` with
+        ``external=True``) may take: the scripted traffic never fills them.
     """
 
-    def __init__(self, config: WorldConfig | dict[str, Any] | None = None, seed: int | None = None):
+    def __init__(self, config: WorldConfig | dict[str, Any] | None = None, seed: int | None = None,
+                 reserved_slots: int = 0):
         if config is None:
             config = WorldConfig()
         elif isinstance(config, dict):
@@ -364,6 +367,12 @@ class World:
         tc = config.traffic
         self.V, self.P = tc.max_vehicles, tc.max_pedestrians
         self.A = self.V + self.P
+        if not (isinstance(reserved_slots, int) and 0 <= reserved_slots <= self.V):
+            raise ValueError(f"reserved_slots must be an integer in [0, max_vehicles = {self.V}], "
+                             f"got {reserved_slots!r}")
+        #: vehicle slots the scripted traffic leaves free for external (learning) vehicles, so that
+        #: a busy junction can never take a learner's place
+        self.reserved_slots = reserved_slots
         self.layout: Layout | None = None
         self._raster = None
         self._alloc()
@@ -767,7 +776,7 @@ class World:
         beyond the arm end, first come first served per lane, and enter as soon as there is room;
         their wait counts in their control delay (the queue is part of the junction's)."""
         V = self.V
-        if self.active[:V].all():
+        if not self._scripted_room():
             return
         # the spawn's own first test, for every lane at once: is the entry clear?
         rear = np.where(self.active[:V], self.s[:V] - self.length[:V] * 0.5, np.inf)
@@ -785,7 +794,7 @@ class World:
                 q.popleft()
                 self._n_waiting -= 1
                 self._t_arrive[i] = t0
-                if self.active[:V].all():
+                if not self._scripted_room():
                     return
 
     def spawn_vehicle(self, route: int, cls: int = 0, style: int = 1, speed_noise: float = 0.0,
@@ -804,7 +813,7 @@ class World:
             if (rear[self._v_lane == self._route_lane[route]] < length + 4.0).any():
                 return -1
         free = np.flatnonzero(~self.active[: self.V])
-        if len(free) == 0:
+        if len(free) == 0 or (not external and not self._scripted_room()):
             return -1
         # clear of every vehicle sharing this stretch of lane?
         act = np.flatnonzero(self.active[: self.V])
@@ -868,6 +877,12 @@ class World:
         if self._shape_class[i] != cls:
             self._reshape(i, cls)
         return i
+
+    def _scripted_room(self) -> bool:
+        """Is there a free vehicle slot the scripted traffic may take (beyond the reserved ones
+        that no external vehicle holds)?"""
+        n_free = self.V - int(np.count_nonzero(self.active[: self.V]))
+        return n_free > max(self.reserved_slots - self._n_external, 0)
 
     def command(self, slot: int, accel: float, steer: float = 0.0) -> None:
         """Set an external vehicle's acceleration (m/s^2) and steering angle (rad, clipped to

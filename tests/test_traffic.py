@@ -250,3 +250,45 @@ def test_random_layouts_are_drawn_like_real_roads():
             if lay.opposite_pairs:
                 major = lay.opposite_pairs[0]
                 assert max(lay.lanes) == max(lay.lanes[m] for m in major)
+
+
+# ---------------------------------------------------------------------------------------------
+# learners always find a place
+def test_scripted_traffic_leaves_the_reserved_slots_free():
+    cfg = WorldConfig(traffic={**TrafficConfig.preset("peak").to_dict(), "max_vehicles": 12})
+    w = World(cfg, seed=0, reserved_slots=2)
+    for _ in range(40):
+        w.step(10)
+        assert w.active[: w.V].sum() <= 10
+    assert w.waiting_vehicles > 0  # saturated: it would have filled them
+    L = w.layout
+    r = int(L.routes_by_arm[0][0])
+    slots = [w.spawn_vehicle(r, s=8.0 + 12.0 * k, speed=0.0, external=True) for k in range(2)]
+    assert min(slots) >= 0
+    with pytest.raises(ValueError, match="reserved_slots"):
+        World(cfg, seed=0, reserved_slots=13)
+
+
+@pytest.mark.parametrize("traffic", ["default", "peak"])
+def test_every_seed_gives_an_episode(traffic):
+    """Seeds 8 and 219 could not reset (every start stayed occupied); one env reused across seeds,
+    and a saturated junction, must always place the learner."""
+    import gymnasium as gym
+
+    env = gym.make("jam/Intersection-v0", world={"traffic": TrafficConfig.preset(traffic).to_dict()},
+                   observe_raster=False)
+    seeds = [8, 219, *range(0, 40 if traffic == "default" else 12)]
+    for s in seeds:
+        obs, info = env.reset(seed=s)
+        assert np.isfinite(obs["agents"]).all()
+        env.step(env.action_space.sample())
+    for _ in range(5):  # plain resets into the running traffic
+        env.reset()
+    env.close()
+
+
+def test_a_start_that_cannot_fit_is_an_error_at_construction():
+    import gymnasium as gym
+
+    with pytest.raises(ValueError, match="ego_start_distance_m"):
+        gym.make("jam/Intersection-v0", ego_start_distance_m=80.0)

@@ -14,10 +14,12 @@ Behaviour:
 * Vehicles follow routes (inbound lane -> connector -> outbound lane) with IDM longitudinal control
   and a curvature feed-forward plus heading/lateral feedback steering law on a kinematic bicycle.
   Leaders are vehicles on a shared stretch of lane (pair tables from :class:`envs.layout.Layout`).
-* Junction access: a vehicle near its stop line asks for the junction. It gets it when its signal
-  allows (green, or yellow too close to stop), or, without signals, when it has priority or an
-  accepted gap (minor arms stop first), and no vehicle already granted on a crossing route is still
-  inside the conflict zone. Simultaneous requests on crossing routes are resolved by priority.
+* Junction access: the first vehicle of a queue, near its stop line, asks for the junction. It gets
+  it when its signal allows (green, or yellow too close to stop) and, for a permitted left turn, an
+  accepted gap in the oncoming traffic; or, without signals, when it has priority or an accepted
+  gap (minor arms stop first); and no vehicle already granted on a crossing route is still inside
+  the conflict zone. Simultaneous requests on crossing routes are resolved by priority. A grant not
+  yet used is released when the light changes and the vehicle can still stop.
 * Vehicles stop before any crossing that a pedestrian occupies; pedestrians step out only when
   their signal (if any) allows, their hesitation has passed and every vehicle that could reach the
   crossing can still stop comfortably.
@@ -182,7 +184,11 @@ def _vehicle_decide(dt, signalized, veh_sig, active, s, speed, length, external,
     junction when its signal allows (green, or yellow too close to stop) or, without signals, when
     its route has priority or it has stopped, no granted vehicle on a crossing route is still in
     the conflict zone, no higher-priority vehicle on one arrives within its accepted gap, and no
-    simultaneous request on a crossing route has precedence (priority, waiting time, slot)."""
+    simultaneous request on a crossing route has precedence (priority, waiting time, slot). Only the
+    head of a queue may ask (its leader, if any, holds the junction already), and at a signal a grant
+    not yet used (the front still before the line) is released when the light stops allowing it and
+    the vehicle can still stop. Priority ranks: the major road over the minor arms; at a signal,
+    oncoming traffic over a permitted left turn, which may also clear at yellow after waiting."""
     V = lead.shape[0]
     INF = np.inf
     for i in range(V):

@@ -8,10 +8,14 @@ value raises ``ValueError`` naming the field, and :meth:`ConfigBase.from_dict` r
 from __future__ import annotations
 
 import dataclasses
-import difflib
 import math
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
+
+# the base lives in a module that imports only the standard library (see there why); re-exported here
+from predictor.config_base import ConfigBase, fail
+
+_fail = fail  # the former private name, still imported by modules of envs/ and training/
 
 __all__ = [
     "ConfigBase",
@@ -33,91 +37,6 @@ VEHICLE_CLASSES: tuple[tuple[str, float, float], ...] = (
 PEDESTRIAN = 3
 PEDESTRIAN_RADIUS_M = 0.3
 MAX_VEHICLE_WIDTH_M = max(c[2] for c in VEHICLE_CLASSES)
-
-
-def _fail(cls_name: str, name: str, msg: str) -> None:
-    raise ValueError(f"{cls_name}.{name}: {msg}")
-
-
-class ConfigBase:
-    """Shared helpers: checked construction from dicts, and conversion back."""
-
-    _nested: ClassVar[dict[str, type]] = {}
-    #: fields that existed once: key -> why it went (a config that sets one is refused with this)
-    _removed: ClassVar[dict[str, str]] = {}
-
-    @classmethod
-    def from_dict(cls, data: dict[str, Any] | None = None, **overrides: Any):
-        """Build from a (possibly nested) dict; unknown keys raise ``ValueError``."""
-        merged = dict(data or {})
-        merged.update(overrides)
-        for k in merged:
-            if k in cls._removed:
-                raise ValueError(f"{cls.__name__}.{k}: {cls._removed[k]}")
-        names = [f.name for f in dataclasses.fields(cls)]
-        unknown = [k for k in merged if k not in names]
-        if unknown:
-            hints = []
-            for k in unknown:
-                close = difflib.get_close_matches(k, names, n=1)
-                hints.append(f"{k!r}" + (f" (did you mean {close[0]!r}?)" if close else ""))
-            raise ValueError(
-                f"{cls.__name__}: unknown config key(s) {', '.join(hints)}; valid keys: {', '.join(names)}"
-            )
-        kwargs = {}
-        for k, v in merged.items():
-            sub = cls._nested.get(k)
-            if sub is not None and isinstance(v, dict):
-                v = sub.from_dict(v)
-            kwargs[k] = v
-        return cls(**kwargs)
-
-    def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
-
-    def replace(self, **changes: Any):
-        """A copy with some fields changed (validated like a fresh config)."""
-        return type(self).from_dict({**{f.name: getattr(self, f.name) for f in dataclasses.fields(self)}, **changes})
-
-    # validation helpers -------------------------------------------------------------------------
-    def _positive(self, *names: str) -> None:
-        for n in names:
-            v = getattr(self, n)
-            if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v) or v <= 0:
-                _fail(type(self).__name__, n, f"must be a positive finite number, got {v!r}")
-
-    def _nonneg(self, *names: str) -> None:
-        for n in names:
-            v = getattr(self, n)
-            if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v) or v < 0:
-                _fail(type(self).__name__, n, f"must be a non-negative finite number, got {v!r}")
-
-    def _int_range(self, name: str, lo: int, hi: int | None = None, value: Any = None) -> None:
-        v = getattr(self, name) if value is None else value
-        if not isinstance(v, int) or isinstance(v, bool) or v < lo or (hi is not None and v > hi):
-            rng = f">= {lo}" if hi is None else f"in [{lo}, {hi}]"
-            _fail(type(self).__name__, name, f"must be an integer {rng}, got {v!r}")
-
-    def _range(self, name: str, lo: float, hi: float) -> None:
-        v = getattr(self, name)
-        if not isinstance(v, (int, float)) or isinstance(v, bool) or not (lo <= v <= hi):
-            _fail(type(self).__name__, name, f"must be in [{lo}, {hi}], got {v!r}")
-
-    def _pair(self, name: str, lo: float = 0.0) -> None:
-        v = getattr(self, name)
-        ok = isinstance(v, (tuple, list)) and len(v) == 2 and all(isinstance(x, (int, float)) for x in v)
-        if not ok or not (lo <= v[0] <= v[1]) or not all(math.isfinite(x) for x in v):
-            _fail(type(self).__name__, name, f"must be a (low, high) pair with {lo} <= low <= high, got {v!r}")
-        object.__setattr__(self, name, (float(v[0]), float(v[1])))
-
-    def _weights(self, name: str, n: int) -> None:
-        v = getattr(self, name)
-        ok = isinstance(v, (tuple, list)) and len(v) == n and all(
-            isinstance(x, (int, float)) and math.isfinite(x) and x >= 0 for x in v
-        )
-        if not ok or sum(v) <= 0:
-            _fail(type(self).__name__, name, f"must be {n} non-negative weights with a positive sum, got {v!r}")
-        object.__setattr__(self, name, tuple(float(x) for x in v))
 
 
 @dataclass(frozen=True)

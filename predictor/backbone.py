@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from envs.config import ConfigBase, _fail
+from .config_base import ConfigBase, fail
 
 __all__ = ["BackboneConfig", "RasterBackbone"]
 
@@ -48,23 +48,23 @@ class BackboneConfig(ConfigBase):
     def __post_init__(self) -> None:
         cn = type(self).__name__
         if self.kind not in _KINDS:
-            _fail(cn, "kind", f"{self.kind!r} is not one of {', '.join(_KINDS)}")
+            fail(cn, "kind", f"{self.kind!r} is not one of {', '.join(_KINDS)}")
         if not isinstance(self.in_channels, int) or self.in_channels < 1:
-            _fail(cn, "in_channels", f"must be a positive integer, got {self.in_channels!r}")
+            fail(cn, "in_channels", f"must be a positive integer, got {self.in_channels!r}")
         w = tuple(self.widths) if isinstance(self.widths, (list, tuple)) else None
         if not w or not all(isinstance(x, int) and x > 0 for x in w):
-            _fail(cn, "widths", f"must be a non-empty list of positive integers, got {self.widths!r}")
+            fail(cn, "widths", f"must be a non-empty list of positive integers, got {self.widths!r}")
         object.__setattr__(self, "widths", w)
         if not isinstance(self.blocks_per_stage, int) or self.blocks_per_stage < 1:
-            _fail(cn, "blocks_per_stage", f"must be a positive integer, got {self.blocks_per_stage!r}")
+            fail(cn, "blocks_per_stage", f"must be a positive integer, got {self.blocks_per_stage!r}")
         if self.resnet_stages not in (1, 2, 3, 4):
-            _fail(cn, "resnet_stages", f"must be 1..4, got {self.resnet_stages!r}")
+            fail(cn, "resnet_stages", f"must be 1..4, got {self.resnet_stages!r}")
         if self.kind == "light" and self.resnet_stages != 4:
-            _fail(cn, "resnet_stages", "applies to kind 'resnet50' only")
+            fail(cn, "resnet_stages", "applies to kind 'resnet50' only")
         if self.kind == "resnet50":
             for name, default in (("widths", (32, 64, 128)), ("blocks_per_stage", 1)):
                 if getattr(self, name) != default:
-                    _fail(cn, name, "applies to kind 'light' only (ResNet-50's widths and depths are fixed)")
+                    fail(cn, name, "applies to kind 'light' only (ResNet-50's widths and depths are fixed)")
 
 
 class _Basic(nn.Module):

@@ -29,9 +29,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from envs.config import ConfigBase, _fail
-
 from .backbone import BackboneConfig, RasterBackbone
+from .config_base import ConfigBase, fail
 
 __all__ = ["MTPConfig", "MTP", "MultipathConfig", "Multipath", "CoverNetConfig", "CoverNet",
            "kmeans_trajectories", "farthest_point_set"]
@@ -53,7 +52,7 @@ class _RasterHeadConfig(ConfigBase):
         if isinstance(self.backbone, dict):
             object.__setattr__(self, "backbone", BackboneConfig.from_dict(self.backbone))
         if not isinstance(self.backbone, BackboneConfig):
-            _fail(type(self).__name__, "backbone",
+            fail(type(self).__name__, "backbone",
                   f"must be a BackboneConfig or dict, got {type(self.backbone).__name__}")
         self._int_range("modes", 1)
         self._int_range("hidden", 1)

@@ -60,3 +60,42 @@ def test_configs_are_frozen_and_hashable():
     with pytest.raises(AttributeError):
         cfg.num_arms = 3  # type: ignore[misc]
     assert hash(cfg) == hash(LayoutConfig())
+
+
+def _loaded_after(code: str) -> set[str]:
+    """Top-level modules present in sys.modules after ``code`` runs in a fresh interpreter."""
+    import json
+    import subprocess
+    import sys
+
+    probe = f"{code}\nimport json, sys\nprint(json.dumps(sorted({{m.split('.')[0] for m in sys.modules}})))"
+    r = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr[-2000:]
+    return set(json.loads(r.stdout.splitlines()[-1]))
+
+
+def test_predictor_imports_no_simulator():
+    """Building a CNN's config or a model loads neither the RL APIs nor the physics and compiled world."""
+    heavy = {"gymnasium", "pettingzoo", "pymunk", "numba", "envs"}
+    loaded = _loaded_after("import predictor.registry; predictor.registry.build_model('mtp')")
+    assert "torch" in loaded and "predictor" in loaded  # the probe saw the import
+    assert not heavy & loaded, sorted(heavy & loaded)
+    # the config base imports only the standard library (envs.config imports it: keep it that way)
+    loaded = _loaded_after("import predictor.config_base")
+    assert "predictor" in loaded
+    assert not ({"numpy", "torch"} | heavy) & loaded, sorted(({"numpy", "torch"} | heavy) & loaded)
+
+
+def test_config_base_is_shared_and_reexported():
+    import envs.config
+    from predictor.backbone import BackboneConfig
+    from predictor.config_base import ConfigBase, fail
+    from training.train import TrainConfig
+
+    assert envs.config.ConfigBase is ConfigBase and envs.config.fail is fail and envs.config._fail is fail
+    for cls in (LayoutConfig, WorldConfig, BackboneConfig, TrainConfig):
+        assert issubclass(cls, ConfigBase)
+    with pytest.raises(ValueError, match=r"^BackboneConfig.kind: 'vgg' is not one of"):
+        BackboneConfig(kind="vgg")
+    with pytest.raises(ValueError, match=r"^X.y: bad$"):
+        fail("X", "y", "bad")

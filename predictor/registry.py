@@ -8,6 +8,7 @@ from typing import Any
 
 from torch import nn
 
+from .mha_jam import VARIANTS as _MHA_VARIANTS
 from .raster_models import MTP, CoverNet, CoverNetConfig, MTPConfig, Multipath, MultipathConfig
 
 __all__ = ["MODELS", "build_model", "model_config"]
@@ -17,6 +18,7 @@ MODELS: dict[str, tuple[type, type[nn.Module]]] = {
     "mtp": (MTPConfig, MTP),
     "multipath": (MultipathConfig, Multipath),
     "covernet": (CoverNetConfig, CoverNet),
+    **_MHA_VARIANTS,  # mha-jam, mha-a, mha-m, mha-sam, mha-jah, mha-jam-offroad
 }
 
 

@@ -1,0 +1,361 @@
+"""MHA-JAM and its variants: shapes, masks, the exact fast attention, the losses against direct
+computations, and a training step. Tiny shapes throughout (each test well under a second)."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from predictor.losses import bivariate_nll, gaussian_params, offroad_distance
+from predictor.mha_jam import MHAJAM, VARIANTS, GridAttention, MHAJAMConfig, probe_bf16, resample_to_grid, social_tensor
+from predictor.registry import MODELS, build_model
+
+KEYS = {"traj", "logits", "probs", "gauss", "attention"}
+#: a small model: 4 modes, 8x8 grid, a tiny light CNN on a 40x40 raster (0.5 m/px would be 100x100)
+SMALL = {"modes": 4, "head_dim": 8, "embed_dim": 8, "encoder_hidden": 8, "decoder_hidden": 16, "hidden": 16,
+         "future_steps": 6, "grid": (8, 8), "backbone": {"widths": [4, 8, 8]}}
+EXTENT = (40.0, 10.0, 25.0)  # ahead, behind, side (m)
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def batch(B=3, N=5, T=5, F=6, H=40, W=40, grid=(8, 8), seed=0, neighbours=None, dtype=torch.float32):
+    """A synthetic batch in the dataset's format; ``neighbours``: how many valid per sample."""
+    g = torch.Generator().manual_seed(seed)
+    M, Nc = grid
+    k = torch.full((B,), N) if neighbours is None else torch.as_tensor(neighbours)
+    present = torch.arange(N)[None] < k[:, None]  # [B, N]
+    mask = present[..., None].expand(-1, -1, T).clone()
+    mask[:, ::2, 0] = False  # some neighbours appeared recently: leading steps invalid
+    cls = torch.where(present, torch.randint(0, 4, (B, N), generator=g), -1)
+    cell = torch.stack((torch.randint(0, M, (B, N), generator=g), torch.randint(0, Nc, (B, N), generator=g)), -1)
+    cell = torch.where(present[..., None], cell, -1)
+    nb = torch.randn(B, N, T, 5, generator=g, dtype=dtype) * 3
+    nb = torch.where(mask[..., None], nb, 0)
+    return {"history": torch.randn(B, T, 5, generator=g, dtype=dtype), "neighbours": nb, "neighbour_mask": mask,
+            "neighbour_class": cls, "neighbour_cell": cell,
+            "future": torch.cumsum(torch.randn(B, F, 2, generator=g, dtype=dtype), 1),
+            "raster": torch.randint(0, 256, (B, 9, H, W), generator=g, dtype=torch.uint8),
+            "distance": torch.rand(B, H, W, generator=g, dtype=dtype) * 3}
+
+
+def small(name="mha-jam", **kw):
+    torch.manual_seed(0)
+    return build_model(name, {**SMALL, **kw})
+
+
+def check_out(out, B, L=4, F=6, grid=(8, 8)):
+    assert KEYS <= set(out)
+    assert out["traj"].shape == (B, L, F, 2) and out["gauss"].shape == (B, L, F, 5)
+    assert out["logits"].shape == out["probs"].shape == (B, L)
+    assert out["attention"].shape == (B, L, *grid)
+    assert torch.isfinite(out["gauss"]).all() and torch.isfinite(out["logits"]).all()
+    torch.testing.assert_close(out["probs"].sum(-1), torch.ones(B))
+    torch.testing.assert_close(out["attention"].sum((-1, -2)), torch.ones(B, L))
+    assert (out["gauss"][..., 2:4] > 0).all() and (out["gauss"][..., 4].abs() < 1).all()
+    assert torch.equal(out["traj"], out["gauss"][..., :2])
+
+
+# ------------------------------------------------------------------------------------------------
+def test_shapes_with_and_without_neighbours():
+    m = small().eval()
+    for counts in ([0, 0, 0], [5, 0, 2]):
+        b = batch(neighbours=counts)
+        with torch.no_grad():
+            check_out(m(b), 3)
+    # no neighbour slots at all (N = 0)
+    with torch.no_grad():
+        check_out(m(batch(N=0)), 3)
+
+
+def test_masked_neighbours_do_not_change_the_prediction():
+    """Padding slots and invalid history steps are ignored: garbage in them changes nothing, and a
+    sample with no neighbours predicts as if its padding did not exist."""
+    m = small().eval()
+    b = batch(neighbours=[2, 0, 5])
+    with torch.no_grad():
+        ref = m(b)
+        junk = dict(b)
+        nb = b["neighbours"].clone()
+        nb[~b["neighbour_mask"]] = 1e3  # invalid steps and padding
+        junk["neighbours"] = nb
+        same = m(junk)
+        torch.testing.assert_close(same["gauss"], ref["gauss"])
+        # a neighbour valid at t_pred whose cell changes moves only its own sample's prediction
+        moved = dict(b)
+        cell = b["neighbour_cell"].clone()
+        cell[0, 0] = torch.tensor([7, 7]) if tuple(cell[0, 0]) != (7, 7) else torch.tensor([0, 0])
+        moved["neighbour_cell"] = cell
+        o = m(moved)
+        assert not torch.allclose(o["gauss"][0], ref["gauss"][0])
+        torch.testing.assert_close(o["gauss"][1:], ref["gauss"][1:])
+
+
+def test_neighbours_on_the_grid_border_and_a_cell_beyond_it():
+    m = small().eval()
+    b = batch(neighbours=[4, 4, 4])
+    b["neighbour_cell"][:, :4] = torch.tensor([[0, 0], [0, 7], [7, 0], [7, 7]])  # the four corners
+    with torch.no_grad():
+        check_out(m(b), 3)
+    b["neighbour_cell"][0, 0] = torch.tensor([8, 0])  # a grid that is not the model's
+    with pytest.raises(ValueError, match="grid"):
+        m(b)
+
+
+def test_social_tensor_sums_agents_sharing_a_cell():
+    s = torch.tensor([[1.0, 2.0], [10.0, 20.0], [5.0, 5.0]])
+    t = social_tensor(s, torch.tensor([0, 0, 1]), torch.tensor([[1, 2], [1, 2], [0, 0]]), 2, (3, 4))
+    assert t.shape == (2, 12, 2)
+    assert torch.equal(t[0, 1 * 4 + 2], torch.tensor([11.0, 22.0]))
+    assert torch.equal(t[1, 0], torch.tensor([5.0, 5.0]))
+    assert t.abs().sum() == 11 + 22 + 10
+
+
+def test_map_features_are_resampled_to_the_grid():
+    f = torch.arange(2 * 3 * 7 * 7, dtype=torch.float32).view(2, 3, 7, 7)
+    assert resample_to_grid(f, (28, 28)).shape == (2, 3, 28, 28)
+    assert resample_to_grid(f, (7, 7)) is f
+    down = resample_to_grid(torch.ones(1, 2, 32, 32), (28, 28))
+    torch.testing.assert_close(down, torch.ones(1, 2, 28, 28))
+    # a constant map stays constant when upsampled (cells cover the same extent)
+    up = resample_to_grid(torch.full((1, 1, 7, 7), 2.0), (28, 28))
+    torch.testing.assert_close(up, torch.full((1, 1, 28, 28), 2.0))
+
+
+def test_target_near_the_raster_edge_and_points_beyond_it():
+    """Predictions far outside the map read the border (finite loss, finite gradients)."""
+    m = small(offroad_weight=1.0)
+    b = batch()
+    with torch.no_grad():
+        for p in m.out.parameters():
+            p.zero_()
+        m.out.bias[:2] = torch.tensor([-200.0, 300.0])  # every mean 200 m left, 300 m ahead
+    out = m(b)
+    terms = m.loss(out, b)
+    assert torch.isfinite(terms["loss"])
+    terms["loss"].backward()
+    assert all(torch.isfinite(p.grad).all() for p in m.parameters() if p.grad is not None)
+    # beyond the top-left corner the value of the top-left pixel is read
+    d = b["distance"]
+    far = offroad_distance(torch.tensor([[[-200.0, 300.0]]]).expand(3, 1, 2), d, *EXTENT)
+    torch.testing.assert_close(far[:, 0], d[:, 0, 0])
+
+
+# ------------------------------------------------------------------------------------------------
+def test_nll_equals_the_bivariate_gaussian_density():
+    rng = np.random.default_rng(0)
+    n = 200
+    mu = rng.normal(size=(n, 2)) * 3
+    sx, sy = rng.uniform(0.05, 4, n), rng.uniform(0.05, 4, n)
+    rho = rng.uniform(-0.99, 0.99, n)
+    y = mu + rng.normal(size=(n, 2)) * np.stack((sx, sy), 1)
+    # density by hand: N(y; mu, Sigma), Sigma = [[sx^2, rho sx sy], [rho sx sy, sy^2]]
+    nll = np.empty(n)
+    for i in range(n):
+        S = np.array([[sx[i] ** 2, rho[i] * sx[i] * sy[i]], [rho[i] * sx[i] * sy[i], sy[i] ** 2]])
+        dv = y[i] - mu[i]
+        dens = math.exp(-0.5 * dv @ np.linalg.inv(S) @ dv) / (2 * math.pi * math.sqrt(np.linalg.det(S)))
+        nll[i] = -math.log(dens)
+    g = torch.tensor(np.concatenate((mu, sx[:, None], sy[:, None], rho[:, None]), 1))
+    got = bivariate_nll(g, torch.tensor(y)).numpy()
+    np.testing.assert_allclose(got, nll, rtol=1e-10, atol=1e-10)
+    assert (got < 0).any()  # small sigmas at the mean: the NLL may be negative (ln 2 pi included)
+
+
+def test_gaussian_params_floor_sigma_and_keep_rho_inside():
+    raw = torch.tensor([[0.0, 0.0, -1e4, 1e4, 1e4], [1.0, -1.0, 0.0, 0.0, -1e4]])
+    g = gaussian_params(raw, 0.05, 0.99)
+    assert g[0, 2] == pytest.approx(0.05) and torch.isfinite(g).all() and g[0, 3] > 1e3
+    assert g[:, 4].abs().max() == pytest.approx(0.99) and (g[:, 4].abs() < 1).all()
+
+
+def test_regression_is_the_min_mode_nll_and_classification_its_cross_entropy():
+    m = small().eval()
+    b = batch()
+    with torch.no_grad():
+        out = m(b)
+        t = m.loss(out, b)
+    nll = bivariate_nll(out["gauss"], b["future"][:, None]).sum(-1)
+    best = nll.argmin(1)
+    torch.testing.assert_close(t["regression"], nll.min(1).values.mean())
+    ce = -(out["logits"].log_softmax(-1)[torch.arange(3), best]).mean()
+    torch.testing.assert_close(t["classification"], ce)
+    torch.testing.assert_close(t["loss"], t["regression"] + t["classification"])  # offroad_weight 0: not added
+    assert t["offroad"] >= 0
+
+
+def test_offroad_is_zero_on_the_road_and_grows_off_it():
+    """A map whose road is the strip |x| <= 5 m: distance max(|x| - 5, 0) at every pixel centre (exact
+    between pixel centres wherever the distance is linear: all but the half pixel at the kerb)."""
+    mpp, (ahead, behind, side) = 0.5, EXTENT
+    H, W = int((ahead + behind) / mpp), int(2 * side / mpp)
+    xc = -side + (torch.arange(W, dtype=torch.float64) + 0.5) * mpp
+    d = (xc.abs() - 5).clamp(min=0)[None, None].expand(1, H, W).contiguous()
+    xs = torch.tensor([0.0, 3.0, -4.6, 6.0, 8.0, -12.0, 20.0], dtype=torch.float64)
+    pts = torch.stack((xs, torch.linspace(-8, 38, len(xs), dtype=torch.float64)), -1)[None].requires_grad_()
+    got = offroad_distance(pts, d, ahead, behind, side)[0]
+    torch.testing.assert_close(got, (xs.abs() - 5).clamp(min=0), atol=1e-9, rtol=0)
+    assert torch.all(got[:3] == 0) and torch.all(got[3:].diff()[:2] > 0)
+    got.sum().backward()  # differentiable: off the road the gradient points away from it
+    gx = pts.grad[0, :, 0]
+    assert torch.all(gx[:3] == 0) and gx[3] > 0 and gx[4] > 0 and gx[5] < 0 and gx[6] > 0
+    # the model's loss: distance summed over the horizon, averaged over modes and samples
+    m = small(offroad_weight=2.0)
+    b = batch(B=1, H=H, W=W)
+    b["distance"] = d.float()
+    out = m(b)
+    t = m.loss(out, b)
+    ref = offroad_distance(out["traj"].detach().double(), d, ahead, behind, side).sum(-1).mean()
+    torch.testing.assert_close(t["offroad"].double(), ref, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(t["loss"], t["regression"] + t["classification"] + 2.0 * t["offroad"])
+
+
+def test_offroad_reads_the_pixel_frame_row_zero_ahead():
+    """A map that is 0 only on the pixel row at y = 30.25 m and its column x = -20.25 m."""
+    mpp, (ahead, behind, side) = 0.5, EXTENT
+    H, W = 100, 100
+    d = torch.ones(1, H, W, dtype=torch.float64)
+    r, c = int((ahead - 30.25) / mpp - 0.5), int((-20.25 + side) / mpp - 0.5)
+    d[0, r, c] = 0.0
+    v = offroad_distance(torch.tensor([[[-20.25, 30.25], [20.25, 30.25], [-20.25, -5.0]]], dtype=torch.float64),
+                         d, ahead, behind, side)
+    torch.testing.assert_close(v[0], torch.tensor([0.0, 1.0, 1.0], dtype=torch.float64), atol=1e-12, rtol=0)
+
+
+# ------------------------------------------------------------------------------------------------
+def test_fast_attention_equals_the_papers_formulation_fp64():
+    torch.manual_seed(0)
+    att = GridAttention(6, 5 + 7, heads=3, head_dim=4).double()
+    q = torch.randn(2, 6, dtype=torch.float64)
+    blocks = [torch.randn(2, 20, 5, dtype=torch.float64), torch.randn(2, 20, 7, dtype=torch.float64) * 3]
+    fast, a_fast = att(q, blocks)
+    ref, a_ref = att.reference(q, blocks)
+    torch.testing.assert_close(a_fast, a_ref, atol=1e-12, rtol=1e-12)
+    torch.testing.assert_close(fast, ref, atol=1e-12, rtol=1e-12)
+    # a key bias (left out of the module) would change nothing: the softmax cancels q_l . b_k,l
+    bk = torch.randn(3 * 4, dtype=torch.float64)
+    Fj = torch.cat(blocks, -1)
+    Q = att.query(q).view(2, 3, 4)
+    K = (att.key(Fj) + bk).view(2, 20, 3, 4)
+    a_bias = (torch.einsum("bld,bsld->bls", Q, K) / 2.0).softmax(-1)
+    torch.testing.assert_close(a_bias, a_ref, atol=1e-12, rtol=1e-12)
+    # gradients agree too
+    gf = torch.autograd.grad(fast.square().sum(), list(att.parameters()))
+    gr = torch.autograd.grad(ref.square().sum(), list(att.parameters()))
+    for a, b in zip(gf, gr, strict=True):
+        torch.testing.assert_close(a, b, atol=1e-10, rtol=1e-10)
+    # the whole model: swapping in the reference changes nothing
+    m = small().double().eval()
+    b = {k: (v.double() if v.is_floating_point() else v) for k, v in batch().items()}
+    b["raster"] = b["raster"].double() / 255
+    with torch.no_grad():
+        o1 = m(b)
+        m.attn.forward = m.attn.reference
+        o2 = m(b)
+    torch.testing.assert_close(o1["gauss"], o2["gauss"], atol=1e-12, rtol=1e-12)
+    torch.testing.assert_close(o1["attention"], o2["attention"], atol=1e-12, rtol=1e-12)
+
+
+def test_decoder_and_encoder_equal_torch_lstm():
+    """The hand-rolled recurrences are nn.LSTM's function (on its own weights)."""
+    m = small().double()
+    z = torch.randn(7, m.decoder.lstm.input_size, dtype=torch.float64)
+    ref, _ = m.decoder.lstm(z[:, None].expand(-1, 6, -1))
+    torch.testing.assert_close(m.decoder(z, 6), ref)
+    x = torch.randn(4, 5, 5, dtype=torch.float64)
+    e = torch.nn.functional.leaky_relu(m.encoder.embed(x), 0.1)
+    ref, _ = m.encoder.lstm(e)
+    torch.testing.assert_close(m.encoder(x, None), ref[:, -1])
+    # masked leading steps = the sequence without them
+    mask = torch.ones(4, 5, dtype=torch.bool)
+    mask[1, :2] = False
+    ref1, _ = m.encoder.lstm(e[1:2, 2:])
+    torch.testing.assert_close(m.encoder(x, mask)[1], ref1[0, -1])
+
+
+def test_one_optimizer_step_lowers_the_loss():
+    m = small().train()  # train mode throughout: BatchNorm uses the batch's statistics both times
+    b = batch(B=4)
+    opt = torch.optim.Adam(m.parameters(), lr=1e-3)
+    loss = m.loss(m(b), b)["loss"]
+    opt.zero_grad()
+    loss.backward()
+    opt.step()
+    with torch.no_grad():
+        after = m.loss(m(b), b)["loss"].item()
+    assert after < loss.item()
+
+
+@pytest.mark.parametrize("name", sorted(VARIANTS))
+def test_every_variant_builds_runs_and_backpropagates(name):
+    m = small(name).train()
+    b = batch()
+    out = m(b)
+    check_out(out, 3)
+    if name == "mha-sam":
+        torch.testing.assert_close(out["attention_agents"].sum((-1, -2)), torch.ones(3, 4))
+    t = m.loss(out, b)
+    assert {"loss", "regression", "classification", "offroad"} <= set(t)
+    t["loss"].backward()
+    grads = [p.grad for p in m.parameters()]
+    assert all(g is not None and torch.isfinite(g).all() for g in grads), name
+    assert hasattr(m, "backbone") == (name != "mha-a")
+    if name == "mha-jam-offroad":
+        assert m.config.offroad_weight > 0
+        torch.testing.assert_close(t["loss"], t["regression"] + t["classification"] + t["offroad"])
+
+
+def test_variants_are_registered_and_any_L_works():
+    for name in VARIANTS:
+        assert name in MODELS
+    m = small(modes=3).eval()
+    with torch.no_grad():
+        check_out(m(batch()), 3, L=3)
+
+
+def test_configs_are_validated():
+    with pytest.raises(ValueError, match="unknown config key"):
+        MHAJAMConfig.from_dict({"heads": 4})
+    with pytest.raises(ValueError, match="context"):
+        build_model("mha-a", {"context": "joint"})
+    with pytest.raises(ValueError, match="rho_limit"):
+        MHAJAMConfig(rho_limit=1.0)
+    with pytest.raises(ValueError, match="grid"):
+        MHAJAMConfig(grid=(28,))
+    with pytest.raises(ValueError, match="offroad_weight"):
+        build_model("mha-jam-offroad", {"offroad_weight": 0.0})
+    c = MHAJAMConfig.from_dict({"grid": [14, 14], "input_size": [224, 224]})
+    assert c.grid == (14, 14) and c.input_size == (224, 224)
+    p = MHAJAMConfig.paper()
+    assert (p.backbone.kind, p.backbone.resnet_stages, p.input_size, p.modes, p.head_dim) == (
+        "resnet50", 2, (224, 224), 16, 64)
+    assert MHAJAMConfig.from_dict(p.to_dict()) == p
+
+
+def test_paper_config_gives_the_papers_28x28x512_map():
+    """500x500 (0.1 m/px) raster -> 224x224 -> ResNet-50 conv3_x: 28x28x512, no resampling."""
+    m = MHAJAM(MHAJAMConfig.paper(modes=2, future_steps=2)).eval()
+    assert m.backbone.out_channels == 512
+    r = torch.zeros(1, 9, 500, 500, dtype=torch.uint8)
+    with torch.no_grad():
+        f = m._map({"raster": r})
+    assert f.shape == (1, 28 * 28, 512)
+
+
+def test_bf16_probe_reports_both_rates():
+    p = probe_bf16(n=128, repeats=2)
+    assert p["fp32_gflops"] > 0 and p["bf16_gflops"] > 0
+    assert p["use_bf16"] == (p["bf16_gflops"] >= 1.2 * p["fp32_gflops"])
+    # autocast: outputs stay finite, Gaussian parameters and probabilities float32
+    m = small().eval()
+    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
+        out = m(batch())
+    assert out["gauss"].dtype == torch.float32 and out["probs"].dtype == torch.float32
+    check_out(out, 3)

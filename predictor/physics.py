@@ -29,6 +29,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from .interface import Predictor
+
 __all__ = [
     "constant_velocity_yaw",
     "constant_velocity_yaw_rate",
@@ -171,8 +173,15 @@ def physics_oracle(history, future, steps: int | None = None, dt: float = 0.5):
     return _out(best, history), choice.astype(np.int64)
 
 
-class ConstantVelocity:
-    """Constant velocity and yaw baseline; ``predict(batch)`` gives K = 1 with probability 1."""
+def _one_mode(traj: np.ndarray | torch.Tensor, device: torch.device) -> dict[str, torch.Tensor]:
+    """``[B, F, 2]`` -> the :class:`~predictor.interface.Predictor` answer: one mode of probability 1."""
+    traj = torch.as_tensor(traj).to(device)[:, None]
+    return {"traj": traj, "probs": torch.ones(traj.shape[0], 1, dtype=torch.float32, device=device)}
+
+
+class ConstantVelocity(Predictor):
+    """Constant velocity and yaw baseline, a :class:`~predictor.interface.Predictor`: ``predict(batch)``
+    gives K = 1 with probability 1, ``steps`` positions ``dt`` s apart; it reads no raster."""
 
     name = "cv"
 
@@ -181,17 +190,18 @@ class ConstantVelocity:
         self.dt, self.steps = float(dt), int(steps)
 
     def predict(self, batch: dict) -> dict:
-        """batch["history"] ``[B, T_h, 5]`` -> ``{"traj": [B, 1, steps, 2], "probs": [B, 1]}`` torch float32."""
+        """batch["history"] ``[B, T_h, 5]`` -> ``{"traj": [B, 1, steps, 2], "probs": [B, 1]}`` torch float32
+        on :attr:`device`."""
         if "history" not in batch:
             raise KeyError(f"{type(self).__name__}.predict needs batch['history'] [B, T_h, 5]")
         h = torch.as_tensor(batch["history"])
-        traj = constant_velocity_yaw(h, self.steps, self.dt)[:, None]
-        return {"traj": traj, "probs": torch.ones(traj.shape[0], 1, dtype=torch.float32, device=traj.device)}
+        return _one_mode(constant_velocity_yaw(h, self.steps, self.dt), self.device)
 
 
-class PhysicsOracle:
+class PhysicsOracle(Predictor):
     """The paper's physics oracle: per instance the best of the four physics models by ADE to the
-    ground-truth future (it looks at ``batch["future"]``, so it is an upper bound, not a predictor)."""
+    ground-truth future (it looks at ``batch["future"]``, so it is an upper bound, not a predictor,
+    though it answers the :class:`~predictor.interface.Predictor` interface)."""
 
     name = "oracle"
 
@@ -201,7 +211,7 @@ class PhysicsOracle:
 
     def predict(self, batch: dict) -> dict:
         """batch["history"] ``[B, T_h, 5]``, batch["future"] ``[B, steps, 2]`` ->
-        ``{"traj": [B, 1, steps, 2], "probs": [B, 1]}`` torch float32."""
+        ``{"traj": [B, 1, steps, 2], "probs": [B, 1]}`` torch float32 on :attr:`device`."""
         if "history" not in batch:
             raise KeyError(f"{type(self).__name__}.predict needs batch['history'] [B, T_h, 5]")
         if "future" not in batch:
@@ -209,5 +219,4 @@ class PhysicsOracle:
                            "picks the physics model closest to it")
         h = torch.as_tensor(batch["history"])
         traj, _ = physics_oracle(h, torch.as_tensor(batch["future"]), self.steps, self.dt)
-        traj = traj[:, None]
-        return {"traj": traj, "probs": torch.ones(traj.shape[0], 1, dtype=torch.float32, device=traj.device)}
+        return _one_mode(traj, self.device)

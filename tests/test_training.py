@@ -438,3 +438,46 @@ def test_torchrun_two_processes_gloo(data, tmp_path):
     hist = ck["state"]["history"]
     assert len(hist) == 1 and hist[0]["val_instances"] == 32  # both halves of val counted once
     assert ck["state"]["step"] == 3  # 96 instances shared by 2 processes, 16 per batch
+
+
+def test_load_predictor_by_name_or_run_folder(data, tmp_path):
+    from predictor.interface import LearnedPredictor, Predictor
+    from predictor.physics import ConstantVelocity, PhysicsOracle
+    from training.checkpoint import load_predictor
+    from training.dataset import PredictionDataset, collate
+
+    runs = tmp_path / "runs"
+    train(data, "mtp", _cfg(epochs=1), runs / "mtp", progress=False)
+    cv = load_predictor("cv", dt=0.25, steps=6)
+    assert isinstance(cv, ConstantVelocity) and (cv.dt, cv.steps) == (0.25, 6)
+    assert isinstance(load_predictor("oracle"), PhysicsOracle)
+    p = load_predictor("mtp", runs=runs, dt=0.5, steps=12)
+    model, ck = load_run(runs / "mtp")
+    assert isinstance(p, LearnedPredictor) and isinstance(p, Predictor)
+    assert p.name == "mtp" and p.needs_raster and p.raster == ck["data"]["raster"] and p.run == runs / "mtp"
+    # the same answer as the run's model, on rasters drawn with the config the predictor asks for
+    ds = PredictionDataset(data, "test", raster=p.raster)
+    batch = collate(ds.__getitems__(list(range(8))))
+    out = p.predict(batch)
+    with torch.no_grad():
+        ref = model(batch)
+    for k in ("traj", "probs", "logits"):
+        torch.testing.assert_close(out[k], ref[k], rtol=0, atol=0)
+    assert load_predictor(runs / "mtp", which="last").name == "mtp"  # a path works, and the last checkpoint
+    # every bad name says what is at fault
+    with pytest.raises(ValueError, match=r"'mtp': trained for 12 future steps at 2(\.0)? Hz, the data has 6 steps"):
+        load_predictor("mtp", runs=runs, steps=6)
+    with pytest.raises(ValueError, match="trained for 12 future steps at 2(\\.0)? Hz, the data has 12 steps at 4 Hz"):
+        load_predictor("mtp", runs=runs, dt=0.25, steps=12)
+    with pytest.raises(ValueError, match=r"'nope': no run folder at .*runs/nope.*or name cv, oracle or a run folder"):
+        load_predictor("nope", runs=runs)
+    with pytest.raises(ValueError, match="empty predictor name"):
+        load_predictor(" ")
+    (runs / "empty").mkdir()
+    with pytest.raises(CheckpointError, match=r"empty/best.pt: no such checkpoint"):
+        load_predictor("empty", runs=runs)
+    with pytest.raises(ValueError, match="device 'gpu'"):
+        load_predictor("cv", device="gpu")
+    # jam evaluate says which --models entry is at fault, with the same error type
+    with pytest.raises(CheckpointError, match=r"^--models .*empty/best.pt: no such checkpoint"):
+        evaluate(data, ["cv", "empty"], tmp_path / "res", runs=runs, workers=0, progress=False)

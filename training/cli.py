@@ -124,7 +124,7 @@ def _dataset_stats(args: argparse.Namespace) -> int:
 def _parse_sets(pairs: list[str] | None) -> dict:
     """``--set key=value`` pairs (value parsed as JSON, else a string); dotted keys nest, and a JSON
     object merges with what earlier pairs set under the same key (as all overrides merge)."""
-    from .train import _deep_merge
+    from .config import deep_merge
 
     out: dict = {}
     for pair in pairs or []:
@@ -146,7 +146,7 @@ def _parse_sets(pairs: list[str] | None) -> dict:
         if isinstance(d.get(leaf), dict):
             if not isinstance(val, dict):
                 raise ValueError(f"--set {pair!r}: {leaf!r} is set twice, as a group and as a value")
-            val = _deep_merge(d[leaf], val)
+            val = deep_merge(d[leaf], val)
         d[leaf] = val
     return out
 

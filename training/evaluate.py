@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import json
 import os
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -29,12 +28,14 @@ import torch
 
 from envs.drivable import DENSE_SPACING_M, path_offroad
 from envs.geometry import target_to_world
+from predictor.interface import LearnedPredictor, Predictor, mode_scores
 from predictor.metrics import per_instance_offroad, per_instance_topk
-from predictor.physics import ConstantVelocity, PhysicsOracle
 
+from .checkpoint import PHYSICS as _PHYSICS
+from .checkpoint import CheckpointError, load_predictor
 from .datagen import MANEUVERS, SPLITS, _atomic_write_bytes
 from .dataset import PredictionDataset, collate
-from .train import load_run, resolve_device
+from .distributed import resolve_device
 
 __all__ = ["evaluate", "TABLE1_METRICS", "OFFROAD_K", "KS"]
 
@@ -47,61 +48,30 @@ _HEADERS = ("MinADE_1", "MinADE_5", "MinADE_10", "MinADE_15", "MinFDE_1", "MinFD
 #: predicted mode, as the devkit's OffRoadRate counts them (``offroad_1`` .. ``offroad_15`` are the
 #: rates over the top k modes, the paper's curve)
 OFFROAD_K = "all"
-PHYSICS = ("cv", "oracle")
+#: the models that need no run folder
+PHYSICS = tuple(_PHYSICS)
 
 
-@dataclass
-class _Entry:
-    name: str
-    predict: Any  # batch -> dict
-    raster: dict | None  # the raster config its inputs need (None: physics, no raster)
-
-
-def _resolve_models(spec: list[str], runs: Path, device: torch.device, dt: float, steps: int) -> list[_Entry]:
-    out: list[_Entry] = []
+def _resolve_models(spec: list[str], runs: Path, device: torch.device, dt: float, steps: int) -> list[Predictor]:
+    out: list[Predictor] = []
     seen = set()
     for item in spec:
         item = item.strip()
         if not item:
             raise ValueError("--models: empty model name in the list")
-        if item == "cv":
-            m = ConstantVelocity(dt=dt, steps=steps)
-            out.append(_Entry("cv", m.predict, None))
-        elif item == "oracle":
-            m = PhysicsOracle(dt=dt, steps=steps)
-            out.append(_Entry("oracle", m.predict, None))
-        else:
-            path = Path(item)
-            if not path.is_dir():
-                if os.sep in item or not (runs / item).is_dir():
-                    raise ValueError(f"--models {item!r}: no run folder at {path if os.sep in item else runs / item} "
-                                     f"(train one with `jam train --model {path.name} --out {runs / path.name}`, "
-                                     f"or name cv, oracle or a run folder)")
-                path = runs / item
-            model, ck = load_run(path)
-            model.to(device)
-            if ck["data"]["future_steps"] != steps or abs(1.0 / ck["data"]["history_hz"] - dt) > 1e-9:
-                raise ValueError(f"--models {item!r}: trained for {ck['data']['future_steps']} future steps at "
-                                 f"{ck['data']['history_hz']} Hz, the data has {steps} at {1.0 / dt:g} Hz")
-            name = ck["model_name"]  # a second run of the same model is told apart by its folder
-            if name in seen:
-                name = f"{name}:{path.name}"
-            out.append(_Entry(name, _learned(model, device), ck["data"]["raster"]))
-        if out[-1].name in seen:
-            raise ValueError(f"--models: {out[-1].name!r} appears twice")
-        seen.add(out[-1].name)
+        try:
+            p = load_predictor(item, runs=runs, device=device, dt=dt, steps=steps)
+        except CheckpointError as e:
+            raise CheckpointError(f"--models {e}") from e
+        except ValueError as e:
+            raise ValueError(f"--models {e}") from e
+        if p.name in seen and isinstance(p, LearnedPredictor):  # a second run of a model: told apart by its folder
+            p.name = f"{p.name}:{Path(p.run).name}"
+        if p.name in seen:
+            raise ValueError(f"--models: {p.name!r} appears twice")
+        seen.add(p.name)
+        out.append(p)
     return out
-
-
-def _learned(model: torch.nn.Module, device: torch.device):
-    @torch.no_grad()
-    def predict(batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-        b = {k: v.to(device) for k, v in batch.items()}
-        o = model(b)
-        # rank by logits where a model has them: a float32 softmax over many modes can round to ties
-        return {"traj": o["traj"].float().cpu(), "probs": o.get("logits", o["probs"]).float().cpu()}
-
-    return predict
 
 
 class _Offroad:
@@ -164,9 +134,10 @@ def evaluate(data: str | os.PathLike, models: list[str], out: str | os.PathLike,
     n = len(base) if not max_instances else min(max_instances, len(base))
     idx_all = np.arange(n)
     # one pass over the split per raster config the models need (physics ride along on the first)
-    groups: dict[str, list[_Entry]] = {}
+    # key "": no raster; "null": the dataset's own raster; else the JSON of a raster config
+    groups: dict[str, list[Predictor]] = {}
     for e in entries:
-        key = json.dumps(e.raster, sort_keys=True) if e.raster is not None else ""
+        key = json.dumps(e.raster, sort_keys=True) if e.needs_raster else ""
         groups.setdefault(key, []).append(e)
     if "" in groups and len(groups) > 1:
         first = next(k for k in groups if k)
@@ -185,7 +156,8 @@ def evaluate(data: str | os.PathLike, models: list[str], out: str | os.PathLike,
             idx = batch["index"].numpy()
             for e in group:
                 o = e.predict(batch)
-                traj, probs = o["traj"].numpy(), o["probs"].numpy()
+                # rank by logits where a model has them: a float32 softmax over many modes can round to ties
+                traj, probs = o["traj"].cpu().numpy(), mode_scores(o).cpu().numpy()
                 m = per_instance_topk(traj, probs, gt, KS) | per_instance_offroad(offroad(idx, traj), probs, KS)
                 acc = per.setdefault(e.name, {})
                 for k, v in m.items():

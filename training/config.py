@@ -1,0 +1,140 @@
+"""The training config of ``jam train``: :class:`TrainConfig`, its named presets and
+:func:`train_config` (a preset or JSON file with overrides merged in).
+
+The model's own config is separate (``TrainConfig.model``, validated by
+:func:`predictor.registry.model_config`).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, ClassVar
+
+from envs.config import RasterConfig
+from predictor.config_base import ConfigBase, fail
+
+from .dataset import FLIP_REMOVED
+
+__all__ = ["TrainConfig", "TRAIN_PRESETS", "train_config", "deep_merge", "metric_names", "VAL_KS"]
+
+#: the k of the validation metrics (the report covers 1..15)
+VAL_KS = (1, 5, 10, 15)
+_SCHEDULES = ("cosine", "step", "constant")
+
+
+@dataclass(frozen=True)
+class TrainConfig(ConfigBase):
+    """How a predictor is trained (the model's own config is separate: ``model``)."""
+
+    _removed: ClassVar[dict[str, str]] = {"augment_flip": FLIP_REMOVED}
+
+    model: dict = field(default_factory=dict)
+    """Fields of the model's config (e.g. ``{"modes": 16, "backbone": {"kind": "resnet50"}}``)."""
+    epochs: int = 20
+    batch_size: int = 32
+    """Per process (the paper's 32)."""
+    lr: float = 1e-3
+    """Adam learning rate (the peak of the schedule)."""
+    weight_decay: float = 0.0
+    schedule: str = "cosine"
+    """``cosine`` (to 1% of lr over ``epochs``), ``step`` (x0.1 every ``step_epochs``) or ``constant``."""
+    step_epochs: int = 10
+    warmup_steps: int = 100
+    """Linear warm-up of the learning rate over the first optimizer steps (0: none)."""
+    grad_clip: float = 5.0
+    """Maximum gradient norm (0: no clipping)."""
+    patience: int = 5
+    """Stop after this many epochs without a better ``select_metric`` (0: never stop early)."""
+    select_metric: str = "minADE_5"
+    """Validation metric (lower is better) that picks ``best.pt``: ``val_loss`` or minADE/minFDE/missrate at
+    k in 1, 5, 10, 15 (e.g. ``minFDE_1``, ``missrate_5_2``)."""
+    num_workers: int = 2
+    """DataLoader worker processes per training process (0: load in the main process)."""
+    raster: dict = field(default_factory=dict)
+    """RasterConfig fields merged over the dataset's raster config (e.g. ``{"meters_per_pixel": 0.1}``
+    keeps the dataset's extents)."""
+    max_train_batches: int = 0
+    """Per epoch, at most this many batches (0: the whole split); for quick runs."""
+    max_val_batches: int = 0
+    channels_last: bool = True
+    """Channels-last memory format for the CNN (faster convolutions on CPU and CUDA)."""
+    bf16: bool = False
+    """bfloat16 autocast for the forward pass (the loss stays float32)."""
+    seed: int = 0
+    log_every: int = 25
+    """Optimizer steps between TensorBoard training scalars."""
+
+    def __post_init__(self) -> None:
+        cn = type(self).__name__
+        if not isinstance(self.model, dict):
+            fail(cn, "model", f"must be a dict of model config fields, got {type(self.model).__name__}")
+        if not isinstance(self.raster, dict):
+            fail(cn, "raster", f"must be a dict of RasterConfig fields, got {type(self.raster).__name__}")
+        if self.raster:
+            RasterConfig.from_dict(self.raster)  # validate now, not at the first batch
+        for n in ("epochs", "batch_size", "step_epochs", "log_every"):
+            self._int_range(n, 1)
+        for n in ("warmup_steps", "patience", "num_workers", "max_train_batches", "max_val_batches", "seed"):
+            self._int_range(n, 0)
+        self._positive("lr")
+        self._nonneg("weight_decay", "grad_clip")
+        if self.schedule not in _SCHEDULES:
+            fail(cn, "schedule", f"{self.schedule!r} is not one of {', '.join(_SCHEDULES)}")
+        if self.select_metric not in metric_names() + ["val_loss"]:
+            fail(cn, "select_metric", f"{self.select_metric!r} is not one of val_loss, {', '.join(metric_names())}")
+        if self.schedule != "step" and self.step_epochs != 10:
+            fail(cn, "step_epochs", f"applies to schedule 'step' only (schedule is {self.schedule!r})")
+        for n in ("channels_last", "bf16"):
+            if not isinstance(getattr(self, n), bool):
+                fail(cn, n, f"must be true or false, got {getattr(self, n)!r}")
+
+
+def metric_names() -> list[str]:
+    """The validation metrics ``select_metric`` may name (besides ``val_loss``)."""
+    return [f"{m}_{k}" for m in ("minADE", "minFDE") for k in VAL_KS] + [f"missrate_{k}_2" for k in VAL_KS]
+
+
+#: named training configs (``jam train --config NAME``); a JSON file path works too
+TRAIN_PRESETS: dict[str, dict[str, Any]] = {
+    "default": {},
+    # seconds on a CPU: the smoke tests and the README's first command
+    "tiny": {"epochs": 2, "batch_size": 16, "max_train_batches": 20, "max_val_batches": 5, "warmup_steps": 5,
+             "num_workers": 0, "model": {"hidden": 32, "backbone": {"widths": [8, 16, 32]}}},
+    # the README's first command: a few minutes per model on 2 CPU cores (the default preset)
+    "quick": {"epochs": 3, "patience": 0, "warmup_steps": 50},
+    # the paper's setting: 0.1 m/px rasters into a ResNet-50 (slow on a CPU)
+    "paper": {"raster": {"meters_per_pixel": 0.1}, "model": {"backbone": {"kind": "resnet50"}}},
+}
+
+
+def train_config(name_or_path: str, **overrides: Any) -> TrainConfig:
+    """A preset by name, or a JSON file of TrainConfig fields, with ``overrides`` on top. A dict
+    override merges into the config's dict field (recursively): ``--config paper --set
+    raster.fade_history=false`` keeps the paper's 0.1 m/px."""
+    if name_or_path in TRAIN_PRESETS:
+        data = json.loads(json.dumps(TRAIN_PRESETS[name_or_path]))
+    elif name_or_path.endswith(".json") or os.path.sep in name_or_path:
+        p = Path(name_or_path)
+        if not p.is_file():
+            raise ValueError(f"--config {name_or_path!r}: no such file")
+        try:
+            data = json.loads(p.read_text())
+        except json.JSONDecodeError as e:
+            raise ValueError(f"--config {name_or_path!r}: not valid JSON ({e})") from e
+        if not isinstance(data, dict):
+            raise ValueError(f"--config {name_or_path!r}: must hold a JSON object of TrainConfig fields")
+    else:
+        raise ValueError(f"unknown training config {name_or_path!r}; presets: {', '.join(TRAIN_PRESETS)} "
+                         "(or a path to a JSON file)")
+    return TrainConfig.from_dict(deep_merge(data, overrides))
+
+
+def deep_merge(a: dict, b: dict) -> dict:
+    """``b`` over ``a``: dicts under the same key merge (recursively), anything else replaces."""
+    out = dict(a)
+    for k, v in b.items():
+        out[k] = deep_merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out

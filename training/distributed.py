@@ -1,0 +1,55 @@
+"""Where a training or evaluation process runs: the device (:func:`resolve_device`) and, under
+``torchrun``, the process group (:func:`init_distributed`: gloo on CPU, nccl on CUDA)."""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+
+import torch
+
+__all__ = ["Dist", "init_distributed", "resolve_device"]
+
+
+@dataclass
+class Dist:
+    """This process's place in the job: ``rank`` of ``world`` processes, ``local_rank`` on its machine."""
+
+    rank: int = 0
+    world: int = 1
+    local_rank: int = 0
+
+    @property
+    def main(self) -> bool:
+        """Rank 0: the process that writes logs and checkpoints."""
+        return self.rank == 0
+
+
+def init_distributed(dev: torch.device) -> Dist:
+    """Join the process group torchrun describes (nothing to do for a single process): nccl for
+    CUDA devices, gloo for CPU."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        return Dist()
+    import torch.distributed as dist
+
+    if dev.type == "cuda":
+        torch.cuda.set_device(dev)
+    if not dist.is_initialized():
+        dist.init_process_group("nccl" if dev.type == "cuda" else "gloo")
+    return Dist(dist.get_rank(), dist.get_world_size(), int(os.environ.get("LOCAL_RANK", "0")))
+
+
+def resolve_device(device: str, local_rank: int = 0) -> torch.device:
+    """``cpu``, ``cuda``, ``cuda:N`` or ``auto`` (CUDA when available). Under torchrun, ``cuda``
+    means this process's local GPU."""
+    if device == "auto":
+        device = "cuda" if torch.cuda.is_available() else "cpu"
+    if device.startswith("cuda"):
+        if not torch.cuda.is_available():
+            raise ValueError(f"device {device!r}: CUDA is not available on this machine (use --device cpu)")
+        if device == "cuda":
+            device = f"cuda:{local_rank}"
+    elif device != "cpu":
+        raise ValueError(f"device {device!r}: use cpu, cuda, cuda:N or auto")
+    return torch.device(device)

@@ -6,15 +6,18 @@ cells, L modes, F future steps):
 
 1. **Trajectory encoder**: every state (x, y, v, a, yaw_rate) -> fully connected layer to 32
    (LeakyReLU 0.1, as in the authors' earlier CS-LSTM code) -> one 64-unit LSTM shared by the target
-   and every neighbour. A neighbour's invalid history steps (``neighbour_mask`` false) leave its
-   state unchanged (a masked update, exact for any pattern of gaps); a neighbour counts when its
+   and every neighbour. A neighbour's invalid history steps (``neighbour_mask`` false) are skipped
+   (valid steps moved to the front of the row, state read after the last one: exact for any pattern
+   of gaps); a neighbour counts when its
    ``neighbour_class >= 0``, its ``neighbour_cell`` is set and it is valid at t_pred. Only counted
    neighbours are encoded (rows gathered first), so zero neighbours cost nothing and work.
 2. **Map encoder**: :class:`~predictor.backbone.RasterBackbone` -> [B, C_m, h, w], resampled to the
-   grid (M, N) when it differs: bilinear (``align_corners=False``, so cell centres of both grids
-   align over the same interaction space) when upsampling, adaptive average pooling when
-   downsampling. The ``light`` default makes 7x7 from the 100x100 0.5 m/px raster, upsampled to
-   28x28; the ``paper`` config (:meth:`MHAJAMConfig.paper`) resizes the 500x500 0.1 m/px raster to
+   grid (M, N) when it differs (:func:`resample_to_grid`): bilinear (``align_corners=False``, so
+   cell centres of both grids align over the same interaction space) when upsampling, adaptive
+   average pooling when downsampling. The resampling is a fixed linear map U [M N, h w]
+   (:func:`resampling_matrix`), folded into the attention (4), so the resampled map is never built.
+   The ``light`` default makes 7x7 from the 100x100 0.5 m/px raster, upsampled to 28x28; the
+   ``paper`` config (:meth:`MHAJAMConfig.paper`) resizes the 500x500 0.1 m/px raster to
    224x224 (``input_size``; area interpolation, an anti-aliased downscale) and cuts ResNet-50 after
    conv3_x: 28x28x512, the paper's map, no resampling.
 3. **Social tensor**: each counted neighbour's encoder state at t_pred is added into its cell of the
@@ -34,10 +37,11 @@ cells, L modes, F future steps):
    1: the value projection is applied to L weighted channel sums instead of to S cells. For the
    default grid this removes the two [B, S, L d] projections (for the paper config 2 x 15 GMAC a
    batch of 32). :meth:`GridAttention.reference` is the paper's formulation, kept for the tests.
-   The channel blocks (social, map) are given separately, so no concatenated tensor is built.
+   The channel blocks (social, map) are given separately, so no concatenated tensor is built, and
+   the map block stays on the CNN's h x w cells: its logits are resampled (U times the coarse
+   logits) and the weights pulled back (U^T alpha), exactly the attention over U F_m.
 5. **Decoder**: one 128-unit LSTM shared by all modes, run once over B x L rows (no loop over modes)
-   with input z_l at every step, the constant input projection computed once instead of per step
-   (same function as ``nn.LSTM`` on the repeated input, whose weights it uses); a fully connected
+   with input z_l at every step (the fused ``nn.LSTM``); a fully connected
    layer gives per step (mu_x, mu_y, sigma_x, sigma_y, rho) (:func:`predictor.losses.gaussian_params`).
 6. **Mode probabilities**: the L contexts z_l concatenated -> FC (``hidden``) -> ReLU -> FC (L) ->
    softmax.
@@ -76,7 +80,7 @@ from .losses import best_mode_losses, gaussian_params, offroad_distance
 
 __all__ = ["MHAJAMConfig", "MHAAConfig", "MHAMConfig", "MHASAMConfig", "MHAJAHConfig",
            "MHAJAMOffroadConfig", "MHAJAM", "GridAttention", "VARIANTS", "PAPER_OVERRIDES", "probe_bf16",
-           "social_tensor", "resample_to_grid"]
+           "social_tensor", "resample_to_grid", "resampling_matrix"]
 
 _CONTEXTS = ("joint", "agents", "map", "separate")
 
@@ -236,33 +240,48 @@ class GridAttention(nn.Module):
         self.key = nn.Linear(channels, heads * head_dim, bias=False)
         self.value = nn.Linear(channels, heads * head_dim)
 
-    def forward(self, query: torch.Tensor, blocks: list[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(self, query: torch.Tensor, blocks: list[torch.Tensor],
+                resamplers: list[torch.Tensor | None] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """``resamplers[i]``: None, or a fixed linear map ``U_i`` [S, S_i] taking block i from its own
+        S_i cells to the S grid cells (the map's resampling, :func:`resampling_matrix`): the block's
+        features on the grid are ``U_i F_i``, and since logits and weighted sums are linear in the
+        features, ``u . (U F)_s = (U (F u))_s`` and ``sum_s alpha_s (U F)_s = (U^T alpha) . F``:
+        the attention runs on the S_i coarse cells, the resampled tensor is never built."""
         L, d, C = self.heads, self.head_dim, self.channels
         B = query.shape[0]
         if sum(b.shape[-1] for b in blocks) != C:
             raise ValueError(f"GridAttention: blocks have {[b.shape[-1] for b in blocks]} channels, expected {C}")
+        res = resamplers or [None] * len(blocks)
         q = self.query(query).view(B, L, d)
-        # u_l = W_k,l^T q_l / sqrt(d): one channel vector per head (the key bias adds q_l . b_k,l to
-        # every cell alike and cancels in the softmax)
+        # u_l = W_k,l^T q_l / sqrt(d): one channel vector per head
         u = torch.matmul(q.transpose(0, 1), self.key.weight.view(L, d, C)).transpose(0, 1) * (d ** -0.5)  # [B,L,C]
         logits, c0 = None, 0
-        for blk in blocks:
+        for blk, U in zip(blocks, res, strict=True):
             c1 = c0 + blk.shape[-1]
-            part = torch.matmul(u[..., c0:c1].to(blk.dtype), blk.transpose(1, 2))  # [B, L, S]
-            logits = part if logits is None else logits + part
+            part = torch.matmul(u[..., c0:c1].to(blk.dtype), blk.transpose(1, 2))  # [B, L, S_i]
+            if U is not None:
+                part = torch.matmul(part, U.t().to(part.dtype))  # [B, L, S]
+            logits = part if logits is None else logits + part.to(logits.dtype)
             c0 = c1
         alpha = (logits if logits.dtype in (torch.float32, torch.float64) else logits.float()).softmax(-1)
-        a = alpha.to(blocks[0].dtype)
-        g = torch.cat([torch.matmul(a, blk) for blk in blocks], -1) if len(blocks) > 1 else torch.matmul(a, blocks[0])
+        gs = []
+        for blk, U in zip(blocks, res, strict=True):
+            a = alpha if U is None else torch.matmul(alpha, U.to(alpha.dtype))  # [B, L, S_i]
+            gs.append(torch.matmul(a.to(blk.dtype), blk))  # [B, L, C_i]: sum_s alpha_l,s F_s
+        g = torch.cat(gs, -1) if len(gs) > 1 else gs[0]
         # A_l = W_v,l (sum_s alpha_l,s F_s) + b_v,l   (alpha sums to 1 over the cells)
         wv = self.value.weight.view(L, d, C)
         out = torch.matmul(g.transpose(0, 1), wv.transpose(1, 2).to(g.dtype)).transpose(0, 1)  # [B, L, d]
         return out + self.value.bias.view(L, d).to(out.dtype), alpha
 
-    def reference(self, query: torch.Tensor, blocks: list[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
-        """The paper's formulation, literally: K_l, V_l for every cell, softmax(Q_l K_l^T / sqrt d)."""
+    def reference(self, query: torch.Tensor, blocks: list[torch.Tensor],
+                  resamplers: list[torch.Tensor | None] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """The paper's formulation, literally: the joint tensor F (resampled blocks concatenated),
+        K_l = phi_l(F), V_l = rho_l(F) for every cell, alpha_l = softmax(Q_l K_l^T / sqrt d)."""
         L, d = self.heads, self.head_dim
-        Fj = torch.cat(blocks, -1)  # [B, S, C]
+        res = resamplers or [None] * len(blocks)
+        Fj = torch.cat([b if U is None else torch.matmul(U.to(b.dtype), b)
+                        for b, U in zip(blocks, res, strict=True)], -1)
         B, S, _ = Fj.shape
         Q = self.query(query).view(B, L, d)
         K = self.key(Fj).view(B, S, L, d)
@@ -294,37 +313,48 @@ def resample_to_grid(fmap: torch.Tensor, grid: tuple[int, int]) -> torch.Tensor:
     return F.interpolate(fmap, size=grid, mode="bilinear", align_corners=False)
 
 
+def resampling_matrix(shape: tuple[int, int], grid: tuple[int, int], dtype: torch.dtype = torch.float32,
+                      device: torch.device | str = "cpu") -> torch.Tensor | None:
+    """The matrix U [M N, h w] of :func:`resample_to_grid` from ``shape`` (h, w) to ``grid`` (cells
+    row-major): ``resample_to_grid(f) == (U @ f.flatten(2).mT).mT.view(...)``; None when equal."""
+    if tuple(shape) == tuple(grid):
+        return None
+    h, w = shape
+    eye = torch.eye(h * w, dtype=torch.float64).view(h * w, 1, h, w)
+    return resample_to_grid(eye, grid).reshape(h * w, -1).t().contiguous().to(dtype=dtype, device=device)
+
+
 class _Encoder(nn.Module):
-    """FC embedding + LSTM over [R, T, 5] with a step mask [R, T] (False: state kept)."""
+    """FC embedding + LSTM over [R, T, 5] with a step mask [R, T] (False: the step is skipped)."""
 
     def __init__(self, embed: int, hidden: int):
         super().__init__()
         self.embed = nn.Linear(5, embed)
-        self.lstm = nn.LSTM(embed, hidden, batch_first=True)  # its weights; run step by step below
+        self.lstm = nn.LSTM(embed, hidden, batch_first=True)
 
     def forward(self, x: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
-        R, T, _ = x.shape
-        H = self.lstm.hidden_size
+        """The state after each row's valid steps, [R, H] (0 for a row with none). Valid steps are
+        moved to the front of their row (stable, so in order) and the fused ``nn.LSTM`` runs over
+        the padded rows; its output at step ``n_valid - 1`` depends on those steps only: exactly the
+        masked recurrence, whatever the pattern of gaps."""
         e = F.leaky_relu(self.embed(x), 0.1)
-        pre = F.linear(e, self.lstm.weight_ih_l0, self.lstm.bias_ih_l0 + self.lstm.bias_hh_l0)  # [R, T, 4H]
-        h = x.new_zeros(R, H, dtype=pre.dtype)
-        c = torch.zeros_like(h)
-        w_hh = self.lstm.weight_hh_l0
-        for t in range(T):
-            g = pre[:, t] + F.linear(h, w_hh.to(h.dtype) if h.dtype != w_hh.dtype else w_hh)
-            i, f, gg, o = g.chunk(4, 1)
-            c_new = torch.sigmoid(f) * c + torch.sigmoid(i) * torch.tanh(gg)
-            h_new = torch.sigmoid(o) * torch.tanh(c_new)
-            if mask is None:
-                h, c = h_new, c_new
-            else:
-                m = mask[:, t, None]
-                h, c = torch.where(m, h_new, h), torch.where(m, c_new, c)
-        return h
+        if mask is None:
+            return self.lstm(e)[1][0][0]
+        R, T = mask.shape
+        n = mask.sum(1)
+        if bool((n == T).all()):
+            return self.lstm(e)[1][0][0]
+        order = torch.argsort((~mask).to(torch.int8), dim=1, stable=True)
+        e = e.gather(1, order[..., None].expand(-1, -1, e.shape[-1]))
+        out = self.lstm(e)[0]
+        h = out[torch.arange(R, device=x.device), (n - 1).clamp(min=0)]
+        return torch.where((n > 0)[:, None], h, torch.zeros_like(h))
 
 
 class _Decoder(nn.Module):
-    """LSTM with a constant input over F steps: the input projection is computed once."""
+    """LSTM over F steps with the context z as its input at every step (the fused ``nn.LSTM``:
+    measured here as fast as a step loop with the constant input projection hoisted, training, and
+    ~2.5x faster without gradients)."""
 
     def __init__(self, inp: int, hidden: int):
         super().__init__()
@@ -332,18 +362,7 @@ class _Decoder(nn.Module):
 
     def forward(self, z: torch.Tensor, steps: int) -> torch.Tensor:
         """[R, inp] -> hidden states [R, steps, H]."""
-        lstm = self.lstm
-        pre = F.linear(z, lstm.weight_ih_l0, lstm.bias_ih_l0 + lstm.bias_hh_l0)
-        h = torch.zeros(z.shape[0], lstm.hidden_size, dtype=pre.dtype, device=z.device)
-        c = torch.zeros_like(h)
-        hs = []
-        for _ in range(steps):
-            g = pre + F.linear(h, lstm.weight_hh_l0.to(h.dtype))
-            i, f, gg, o = g.chunk(4, 1)
-            c = torch.sigmoid(f) * c + torch.sigmoid(i) * torch.tanh(gg)
-            h = torch.sigmoid(o) * torch.tanh(c)
-            hs.append(h)
-        return torch.stack(hs, 1)
+        return self.lstm(z[:, None].expand(-1, steps, -1))[0]
 
 
 class MHAJAM(nn.Module):
@@ -363,6 +382,7 @@ class MHAJAM(nn.Module):
             self.backbone = RasterBackbone(c.backbone)
             Cm = self.backbone.out_channels
         self.map_channels = Cm
+        self._resamplers: dict = {}  # (h, w), dtype, device -> resampling matrix (not state)
         if c.context == "separate":
             self.attn_agents = GridAttention(Ch, Ch, L, d)
             self.attn_map = GridAttention(Ch, Cm, L, d)
@@ -400,20 +420,25 @@ class MHAJAM(nn.Module):
         soc = social_tensor(h[B:], bi, cell[bi, ni], B, c.grid)
         return h[:B], soc
 
-    def _map(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
-        """Map features [B, S, C_m] on the grid (cells row-major, channels last)."""
+    def _map(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Map features [B, h w, C_m] on the CNN's own cells (row-major, channels last) and the
+        resampling matrix U [M N, h w] to the grid (None when the CNN's map is the grid)."""
         c = self.config
         r = batch["raster"]
         if c.input_size is not None and tuple(r.shape[-2:]) != c.input_size:
             x = r.float() * (1.0 / 255.0) if r.dtype == torch.uint8 else r
             r = F.interpolate(x, size=c.input_size, mode="area")
-        f = resample_to_grid(self.backbone(r), c.grid)
-        return f.permute(0, 2, 3, 1).reshape(f.shape[0], -1, f.shape[1])
+        f = self.backbone(r)
+        hw = tuple(f.shape[-2:])
+        U = self._resamplers.get((hw, f.dtype, f.device))
+        if U is None and hw != c.grid:
+            U = self._resamplers[(hw, f.dtype, f.device)] = resampling_matrix(hw, c.grid, f.dtype, f.device)
+        return f.permute(0, 2, 3, 1).reshape(f.shape[0], -1, f.shape[1]), U
 
     def forward(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         c = self.config
         hT, soc = self._agents(batch)
-        fmap = self._map(batch) if self.uses_map else None
+        fmap, U = self._map(batch) if self.uses_map else (None, None)
         B, L = hT.shape[0], c.modes
         M, N = c.grid
         out: dict[str, torch.Tensor] = {}
@@ -421,13 +446,13 @@ class MHAJAM(nn.Module):
             soc = soc.to(fmap.dtype)
         if c.context == "separate":
             a_ag, w_ag = self.attn_agents(hT, [soc])
-            a_map, w_map = self.attn_map(hT, [fmap])
+            a_map, w_map = self.attn_map(hT, [fmap], [U])
             A = torch.cat((a_ag, a_map.to(a_ag.dtype)), -1)
             alpha = w_map
             out["attention_agents"] = w_ag.view(B, L, M, N)
         else:
-            blocks = [b for b in (soc, fmap) if b is not None]
-            A, alpha = self.attn(hT, blocks)
+            blocks = [(b, u) for b, u in ((soc, None), (fmap, U)) if b is not None]
+            A, alpha = self.attn(hT, [b for b, _ in blocks], [u for _, u in blocks])
         if self.mix is not None:
             A = self.mix(A.reshape(B, -1)).view(B, L, -1)
         z = torch.cat((hT[:, None].expand(-1, L, -1).to(A.dtype), A), -1)  # [B, L, zdim]

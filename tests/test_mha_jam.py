@@ -8,7 +8,16 @@ import pytest
 import torch
 
 from predictor.losses import bivariate_nll, gaussian_params, offroad_distance
-from predictor.mha_jam import MHAJAM, VARIANTS, GridAttention, MHAJAMConfig, probe_bf16, resample_to_grid, social_tensor
+from predictor.mha_jam import (
+    MHAJAM,
+    VARIANTS,
+    GridAttention,
+    MHAJAMConfig,
+    probe_bf16,
+    resample_to_grid,
+    resampling_matrix,
+    social_tensor,
+)
 from predictor.registry import MODELS, build_model
 
 KEYS = {"traj", "logits", "probs", "gauss", "attention"}
@@ -127,6 +136,15 @@ def test_map_features_are_resampled_to_the_grid():
     # a constant map stays constant when upsampled (cells cover the same extent)
     up = resample_to_grid(torch.full((1, 1, 7, 7), 2.0), (28, 28))
     torch.testing.assert_close(up, torch.full((1, 1, 28, 28), 2.0))
+
+
+def test_resampling_matrix_is_the_resampling():
+    for shape, grid in (((7, 7), (28, 28)), ((32, 30), (28, 28)), ((5, 9), (8, 8))):
+        f = torch.randn(2, 3, *shape, dtype=torch.float64)
+        U = resampling_matrix(shape, grid, torch.float64)
+        want = resample_to_grid(f, grid).flatten(2)
+        torch.testing.assert_close(torch.matmul(U, f.flatten(2).mT).mT, want)
+    assert resampling_matrix((28, 28), (28, 28)) is None
 
 
 def test_target_near_the_raster_edge_and_points_beyond_it():
@@ -251,7 +269,8 @@ def test_fast_attention_equals_the_papers_formulation_fp64():
     gr = torch.autograd.grad(ref.square().sum(), list(att.parameters()))
     for a, b in zip(gf, gr, strict=True):
         torch.testing.assert_close(a, b, atol=1e-10, rtol=1e-10)
-    # the whole model: swapping in the reference changes nothing
+    # the whole model (its 3x3 CNN map resampled to the 8x8 grid inside the attention): swapping in
+    # the reference, which builds the resampled joint tensor, changes nothing
     m = small().double().eval()
     b = {k: (v.double() if v.is_floating_point() else v) for k, v in batch().items()}
     b["raster"] = b["raster"].double() / 255
@@ -263,21 +282,22 @@ def test_fast_attention_equals_the_papers_formulation_fp64():
     torch.testing.assert_close(o1["attention"], o2["attention"], atol=1e-12, rtol=1e-12)
 
 
-def test_decoder_and_encoder_equal_torch_lstm():
-    """The hand-rolled recurrences are nn.LSTM's function (on its own weights)."""
+def test_encoder_skips_invalid_steps():
+    """The state of a row with invalid steps is the LSTM run over its valid steps only."""
     m = small().double()
-    z = torch.randn(7, m.decoder.lstm.input_size, dtype=torch.float64)
-    ref, _ = m.decoder.lstm(z[:, None].expand(-1, 6, -1))
-    torch.testing.assert_close(m.decoder(z, 6), ref)
     x = torch.randn(4, 5, 5, dtype=torch.float64)
     e = torch.nn.functional.leaky_relu(m.encoder.embed(x), 0.1)
     ref, _ = m.encoder.lstm(e)
     torch.testing.assert_close(m.encoder(x, None), ref[:, -1])
-    # masked leading steps = the sequence without them
     mask = torch.ones(4, 5, dtype=torch.bool)
-    mask[1, :2] = False
-    ref1, _ = m.encoder.lstm(e[1:2, 2:])
-    torch.testing.assert_close(m.encoder(x, mask)[1], ref1[0, -1])
+    mask[1, :2] = False  # appeared recently
+    mask[2, [1, 3]] = False  # gaps
+    mask[3] = False  # never valid: zero state
+    h = m.encoder(x, mask)
+    torch.testing.assert_close(h[0], ref[0, -1])
+    torch.testing.assert_close(h[1], m.encoder.lstm(e[1:2, 2:])[0][0, -1])
+    torch.testing.assert_close(h[2], m.encoder.lstm(e[2:3, [0, 2, 4]])[0][0, -1])
+    assert torch.equal(h[3], torch.zeros_like(h[3]))
 
 
 def test_one_optimizer_step_lowers_the_loss():
@@ -345,8 +365,8 @@ def test_paper_config_gives_the_papers_28x28x512_map():
     assert m.backbone.out_channels == 512
     r = torch.zeros(1, 9, 500, 500, dtype=torch.uint8)
     with torch.no_grad():
-        f = m._map({"raster": r})
-    assert f.shape == (1, 28 * 28, 512)
+        f, U = m._map({"raster": r})
+    assert f.shape == (1, 28 * 28, 512) and U is None
 
 
 def test_bf16_probe_reports_both_rates():

@@ -5,7 +5,7 @@ imports) rather than ``envs/``: ``import envs.config`` runs ``envs/__init__``, w
 gymnasium and pettingzoo to register the env ids, and its world loads pymunk and numba; a CNN's
 config should cost none of that. ``envs.config`` re-exports both names, so its configs and the
 old imports keep working. Keep this module free of any import beyond the standard library: the
-env imports it (tests/test_config.py checks that it loads no third-party package).
+env imports it (tests/test_config.py checks that it loads nothing beyond the standard library).
 
 A subclass is a frozen dataclass validated in ``__post_init__``: a bad value raises ``ValueError``
 naming ``Class.field``, and :meth:`ConfigBase.from_dict` rejects unknown keys (with a suggestion

@@ -50,6 +50,14 @@ from torch import nn
 __all__ = ["Predictor", "LearnedPredictor", "mode_scores"]
 
 
+def _device(device: str | torch.device) -> torch.device:
+    """``device`` as tensors on it report it (``cuda`` -> ``cuda:N``, the current device)."""
+    d = torch.device(device)
+    if d.type == "cuda" and d.index is None:
+        d = torch.device("cuda", torch.cuda.current_device())
+    return d
+
+
 def mode_scores(out: dict[str, torch.Tensor]) -> torch.Tensor:
     """``[B, K]`` scores that rank a prediction's modes: its ``logits`` where it has them, else ``probs``."""
     return out["logits"] if "logits" in out else out["probs"]
@@ -71,7 +79,7 @@ class Predictor(ABC):
 
     def to(self, device: str | torch.device) -> Predictor:
         """Compute and answer on ``device`` from now on; returns ``self``."""
-        self.device = torch.device(device)
+        self.device = _device(device)
         return self
 
     def __repr__(self) -> str:
@@ -107,8 +115,8 @@ class LearnedPredictor(Predictor):
             self.to(device)
 
     def to(self, device: str | torch.device) -> LearnedPredictor:
-        self.model.to(device)
-        self.device = torch.device(device)
+        self.device = _device(device)
+        self.model.to(self.device)
         return self
 
     @torch.no_grad()

@@ -81,9 +81,11 @@ def test_predictor_imports_no_simulator():
     assert "torch" in loaded and "predictor" in loaded  # the probe saw the import
     assert not heavy & loaded, sorted(heavy & loaded)
     # the config base imports only the standard library (envs.config imports it: keep it that way)
-    loaded = _loaded_after("import predictor.config_base")
-    assert "predictor" in loaded
-    assert not ({"numpy", "torch"} | heavy) & loaded, sorted(({"numpy", "torch"} | heavy) & loaded)
+    import sys
+
+    new = _loaded_after("import predictor.config_base") - _loaded_after("pass")
+    assert "predictor" in new
+    assert new <= set(sys.stdlib_module_names) | {"predictor"}, sorted(new - set(sys.stdlib_module_names))
 
 
 def test_config_base_is_shared_and_reexported():

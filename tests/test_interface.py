@@ -57,7 +57,8 @@ def test_every_registered_model_answers_the_interface_as_its_forward_did(name):
     m = _model(name)
     m.train()
     p = LearnedPredictor(m, name=name, raster={"meters_per_pixel": 0.5})
-    assert isinstance(p, Predictor) and p.name == name and p.needs_raster and p.raster == {"meters_per_pixel": 0.5}
+    assert isinstance(p, Predictor) and p.name == name and p.raster == {"meters_per_pixel": 0.5}
+    assert p.needs_raster is getattr(m, "needs_raster", True)  # a model says so when it reads no raster
     assert LearnedPredictor(m).name == m.name  # the default label (variants of one class share it)
     assert p.device == torch.device("cpu")
     batch = _batch()
@@ -117,4 +118,4 @@ def test_predictors_answer_on_their_device():
     batch = _batch()  # on the CPU: predict moves what it reads
     for p in (ConstantVelocity().to("cuda"), LearnedPredictor(_model("mtp"), device="cuda")):
         out = p.predict(batch)
-        assert out["traj"].is_cuda and out["probs"].is_cuda and p.device.type == "cuda"
+        assert out["traj"].device == out["probs"].device == p.device and p.device.type == "cuda"

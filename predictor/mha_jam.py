@@ -375,6 +375,8 @@ class MHAJAM(nn.Module):
         self.config = c = config or MHAJAMConfig()
         self.uses_agents = c.context in ("joint", "agents", "separate")
         self.uses_map = c.context in ("joint", "map", "separate")
+        self.needs_raster = self.uses_map  # predictor.interface: MHA-A reads no raster
+        self.name = next((n for n, (cc, _) in VARIANTS.items() if type(c) is cc), "mha-jam")
         self.encoder = _Encoder(c.embed_dim, c.encoder_hidden)
         Ch, L, d = c.encoder_hidden, c.modes, c.head_dim
         Cm = 0

@@ -326,7 +326,8 @@ def test_every_variant_builds_runs_and_backpropagates(name):
     t["loss"].backward()
     grads = [p.grad for p in m.parameters()]
     assert all(g is not None and torch.isfinite(g).all() for g in grads), name
-    assert hasattr(m, "backbone") == (name != "mha-a")
+    assert hasattr(m, "backbone") == (name != "mha-a") == m.needs_raster
+    assert m.name == name
     if name == "mha-jam-offroad":
         assert m.config.offroad_weight > 0
         torch.testing.assert_close(t["loss"], t["regression"] + t["classification"] + t["offroad"])

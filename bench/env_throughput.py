@@ -3,7 +3,7 @@
     pip install -e ".[bench]"      # highway-env, for the comparison
     python bench/env_throughput.py [--quick]
 
-Ours: ``jam/Intersection-v0`` at its default config, with full observations (raster + histories)
+Ours: ``jam/Intersection-v1`` at its default config, with full observations (raster + histories)
 every step, random actions; theirs: ``intersection-v0`` at its default config (1 action per
 simulated second, 15 Hz simulation). Both are measured as simulated seconds per wall second (median
 over repeated blocks), and ours also through ``gymnasium.make_vec`` with 2 async processes. The
@@ -46,7 +46,7 @@ def run_blocks(env, steps: int, blocks: int, sim_dt: float) -> tuple[float, floa
 
 
 def ours(steps: int, blocks: int, **config) -> dict:
-    env = gym.make("jam/Intersection-v0", **config)
+    env = gym.make("jam/Intersection-v1", **config)
     sim_dt = 1.0 / env.unwrapped.config.policy_hz
     sps, sim = run_blocks(env, steps, blocks, sim_dt)
     env.close()
@@ -54,7 +54,7 @@ def ours(steps: int, blocks: int, **config) -> dict:
 
 
 def ours_async(steps: int, blocks: int) -> dict:
-    vec = gym.make_vec("jam/Intersection-v0", num_envs=2, vectorization_mode="async")
+    vec = gym.make_vec("jam/Intersection-v1", num_envs=2, vectorization_mode="async")
     sim_dt = 1.0 / IntersectionConfig().policy_hz
     vec.reset(seed=0)
     vec.action_space.seed(0)
@@ -92,7 +92,7 @@ def main() -> None:
     args = ap.parse_args()
     blocks = 3 if args.quick else 7
     mine = ours(100 if args.quick else 300, blocks)
-    print(f"jam/Intersection-v0: {mine['steps_per_second']:.0f} steps/s = "
+    print(f"jam/Intersection-v1: {mine['steps_per_second']:.0f} steps/s = "
           f"{mine['sim_seconds_per_wall_second']:.0f} simulated s per wall s (raster + histories every step)")
     other = theirs(10 if args.quick else 30, blocks)
     result = dict(mine)

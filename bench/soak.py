@@ -38,7 +38,7 @@ import numpy as np  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
 import envs  # noqa: E402,F401
-from envs import intersection_v0  # noqa: E402
+from envs import intersection_v1  # noqa: E402
 from envs.intersection_env import IntersectionEnv  # noqa: E402
 
 WORLD = {"random_layout": True}
@@ -183,7 +183,7 @@ def soak_pettingzoo(steps: int, seed: int, bar: tqdm, rss_every: int, num_agents
                 t.exception(env, "reset(seed)", e)
         raise RuntimeError("1000 seeded resets failed in a row")
 
-    env = intersection_v0.parallel_env(num_agents=num_agents, world=WORLD)
+    env = intersection_v1.parallel_env(num_agents=num_agents, world=WORLD)
     for i, a in enumerate(env.possible_agents):
         env.action_space(a).seed(seed + i)
     obs = fresh(env)

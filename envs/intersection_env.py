@@ -323,7 +323,11 @@ class IntersectionEnv(gym.Env):
     (``DISPLAY``/``WAYLAND_DISPLAY``, or ``SDL_VIDEODRIVER=dummy`` headless), else the constructor
     raises an error naming what is missing.
 
-    **Version history**: v0: initial release.
+    **Version history**: v1: traffic that flows (two-phase signals with permitted left turns where
+    arms lie opposite, demand per lane at HCM LOS C-D, the queue-head rule that ended gridlock,
+    arrivals that wait to enter), a world of 48 vehicle slots with one kept free for the learner,
+    starts moved back along a queued lane, and the ``human`` render mode. v0: initial release
+    (split phasing, saturated traffic that could gridlock; ``make`` of a v0 id now says to use v1).
     """
 
     metadata = {"render_modes": ["rgb_array", "human"], "render_fps": 2}
@@ -332,7 +336,7 @@ class IntersectionEnv(gym.Env):
         self.config = cfg = IntersectionConfig.from_dict(config)
         self.render_mode = check_render_mode(render_mode, self.metadata)
         self.metadata = {**self.metadata, "render_fps": render_fps(cfg.policy_hz)}
-        self._window = human_window(self.render_mode, "jam/Intersection-v0")
+        self._window = human_window(self.render_mode, "jam/Intersection-v1")
         self.action_space = action_space(cfg)
         self.observation_space = observation_space(cfg.world, cfg.max_agents, cfg.observe_raster)
         self.world: World | None = None

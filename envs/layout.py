@@ -505,11 +505,12 @@ class Layout:
         return [np.flatnonzero(self.route_entry_arm == a.index) for a in self.arms]
 
 
-@functools.lru_cache(maxsize=128)
+@functools.lru_cache(maxsize=64)
 def cached_layout(config: LayoutConfig) -> Layout:
     """The :class:`Layout` of ``config``, built once per process (a build takes 0.1-0.7 s; worlds,
     dataset generation and loaders meet the same few layouts again and again). Treat it as
-    read-only: it is shared."""
+    read-only: it is shared. The 64 most recent are kept (~1.2 MB each: the nuscenes preset's 56
+    layouts fit)."""
     return Layout(config)
 
 

@@ -11,14 +11,14 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 import envs  # noqa: F401  (registers the ids)
-from envs import intersection_v0
+from envs import intersection_v1
 from envs.intersection_env import REWARD_TERMS, IntersectionEnv
 from envs.layout import TURN_NAMES
 
 FAST = {"world": {"traffic": {"warmup_s": 10.0}}, "max_episode_s": 20.0}
 # no other traffic: nothing but the ego's own driving can end its episode
 CLEAR = {"traffic": {"warmup_s": 0.0, "vehicle_demand_vphpl": 0.0, "pedestrian_rate_per_arm": 0.0}}
-GYM_IDS = ["jam/Intersection-v0", "jam/IntersectionDiscrete-v0"]
+GYM_IDS = ["jam/Intersection-v1", "jam/IntersectionDiscrete-v1"]
 
 
 @pytest.mark.parametrize("env_id", GYM_IDS)
@@ -29,7 +29,7 @@ def test_gymnasium_check_env(env_id):
 
 
 def test_make_in_a_fresh_process_via_module_prefix():
-    code = "import gymnasium as gym; e = gym.make('envs:jam/Intersection-v0', world={'traffic': {'warmup_s': 5.0}}); " \
+    code = "import gymnasium as gym; e = gym.make('envs:jam/Intersection-v1', world={'traffic': {'warmup_s': 5.0}}); " \
            "o, _ = e.reset(seed=0); print(sorted(o))"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert "raster" in out.stdout and "agents" in out.stdout
@@ -250,18 +250,18 @@ def test_gym_determinism_over_200_steps():
 def test_pettingzoo_parallel_api():
     from pettingzoo.test import parallel_api_test
 
-    env = intersection_v0.parallel_env(num_agents=2, **FAST)
+    env = intersection_v1.parallel_env(num_agents=2, **FAST)
     parallel_api_test(env, num_cycles=30)
 
 
 def test_pettingzoo_registry_and_aec():
-    env = pettingzoo.make("parallel", "jam/intersection-v0", num_agents=2, **FAST)
+    env = pettingzoo.make("parallel", "jam/intersection-v1", num_agents=2, **FAST)
     obs, infos = env.reset(seed=0)
     assert set(obs) == set(env.agents) == {"vehicle_0", "vehicle_1"}
     assert env.observation_space("vehicle_0") is env.observation_space("vehicle_0")
     # the AEC version (parallel_to_aec) plays exactly as the native ParallelEnv under the same actions
     cfg = {**FAST, "max_episode_s": 8.0}
-    par = intersection_v0.parallel_env(num_agents=2, **cfg)
+    par = intersection_v1.parallel_env(num_agents=2, **cfg)
     obs, _ = par.reset(seed=0)
     seen = {a: [(obs[a], 0.0, False, False)] for a in obs}
     t = 0
@@ -270,7 +270,7 @@ def test_pettingzoo_registry_and_aec():
         for a in obs:
             seen[a].append((obs[a], rew[a], term[a], trunc[a]))
         t += 1
-    aec = intersection_v0.env(num_agents=2, **cfg)
+    aec = intersection_v1.env(num_agents=2, **cfg)
     aec.reset(seed=0)
     got = {a: [] for a in aec.possible_agents}
     for agent in aec.agent_iter(max_iter=1000):
@@ -295,7 +295,7 @@ def _act(agent, t):
 
 
 def _rollout_pz(seed, steps):
-    env = intersection_v0.parallel_env(num_agents=2, **{**FAST, "max_episode_s": 1000.0})
+    env = intersection_v1.parallel_env(num_agents=2, **{**FAST, "max_episode_s": 1000.0})
     obs, _ = env.reset(seed=seed)
     out = []
     for t in range(steps):
@@ -312,7 +312,7 @@ def test_pettingzoo_determinism_over_200_steps():
 
 
 def test_physics_steps_once_per_joint_action():
-    env = intersection_v0.parallel_env(num_agents=3, **FAST)
+    env = intersection_v1.parallel_env(num_agents=3, **FAST)
     env.reset(seed=0)
     before = env.world.step_count
     env.step({a: np.zeros(2, np.float32) for a in env.agents})
@@ -351,7 +351,7 @@ def test_gym_env_pickled_mid_episode_continues_identically():
 
 
 def test_pettingzoo_env_pickled_mid_episode_continues_identically():
-    pz = intersection_v0.parallel_env(num_agents=2, **{**FAST, "max_episode_s": 6.0})
+    pz = intersection_v1.parallel_env(num_agents=2, **{**FAST, "max_episode_s": 6.0})
     pz.reset(seed=1)
     pz.step({a: _act(a, 0) for a in pz.agents})
     clone = pickle.loads(pickle.dumps(pz))
@@ -372,14 +372,14 @@ def test_pettingzoo_env_pickled_mid_episode_continues_identically():
 
 
 def test_make_vec_async_rollout():
-    vec = gym.make_vec("jam/Intersection-v0", num_envs=2, vectorization_mode="async", **FAST)
+    vec = gym.make_vec("jam/Intersection-v1", num_envs=2, vectorization_mode="async", **FAST)
     obs, _ = vec.reset(seed=0)
     assert obs["raster"].shape == (2, 9, 100, 100)
     for _ in range(5):
         obs, r, term, trunc, _ = vec.step(vec.action_space.sample())
     assert r.shape == (2,)
     vec.close()
-    sync = gym.make_vec("jam/Intersection-v0", num_envs=2, vectorization_mode="sync", **FAST)
+    sync = gym.make_vec("jam/Intersection-v1", num_envs=2, vectorization_mode="sync", **FAST)
     sync.reset(seed=0)
     sync.step(sync.action_space.sample())
     sync.close()
@@ -391,7 +391,7 @@ def test_torchrl_wrappers_pass_check_env_specs():
 
     g = GymWrapper(IntersectionEnv(**FAST))
     check_env_specs(g)
-    p = PettingZooWrapper(intersection_v0.parallel_env(num_agents=2, **FAST), use_mask=True)
+    p = PettingZooWrapper(intersection_v1.parallel_env(num_agents=2, **FAST), use_mask=True)
     check_env_specs(p)
     s = SerialEnv(2, lambda: GymWrapper(IntersectionEnv(**FAST)))
     td = s.rollout(3, break_when_any_done=False)
@@ -456,7 +456,7 @@ def _make_torchrl_gym():
 def _make_torchrl_pz():
     from torchrl.envs import PettingZooWrapper
 
-    return PettingZooWrapper(intersection_v0.parallel_env(num_agents=2, **FAST), use_mask=True)
+    return PettingZooWrapper(intersection_v1.parallel_env(num_agents=2, **FAST), use_mask=True)
 
 
 def test_torchrl_parallel_env_with_both_wrappers():
@@ -475,7 +475,7 @@ def test_one_env_survives_many_seeded_resets_on_random_layouts():
     cfg = {"world": {"random_layout": True, "traffic": {"warmup_s": 5.0}}, "max_episode_s": 4.0,
            "episodes_per_world": 2}
     g = IntersectionEnv(**cfg)
-    p = intersection_v0.parallel_env(num_agents=2, **cfg)
+    p = intersection_v1.parallel_env(num_agents=2, **cfg)
     g.action_space.seed(0)
     layouts = set()
     for s in range(6):
@@ -502,7 +502,7 @@ def test_one_env_survives_many_seeded_resets_on_random_layouts():
 # ---------------------------------------------------------------------------------------------
 # render_mode="human": a pygame window drawing the rgb_array frames
 
-HUMAN_MAKERS = {"gym": IntersectionEnv, "pettingzoo": lambda **k: intersection_v0.parallel_env(num_agents=2, **k)}
+HUMAN_MAKERS = {"gym": IntersectionEnv, "pettingzoo": lambda **k: intersection_v1.parallel_env(num_agents=2, **k)}
 
 
 def test_render_metadata():
@@ -591,7 +591,7 @@ def test_pettingzoo_render_test(monkeypatch):
     made = []
 
     def make(render_mode=None):
-        aec = intersection_v0.env(render_mode=render_mode, num_agents=2, **FAST)
+        aec = intersection_v1.env(render_mode=render_mode, num_agents=2, **FAST)
         aec.unwrapped.metadata["render_fps"] = 0  # render_test draws ~20 frames
         made.append(render_mode)
         return aec
@@ -607,7 +607,7 @@ def test_gymnasium_play_drives_the_env(monkeypatch):
     from gymnasium.utils.play import play
 
     monkeypatch.setenv("SDL_VIDEODRIVER", "dummy")
-    env = gym.make("jam/IntersectionDiscrete-v0", render_mode="rgb_array", **FAST)
+    env = gym.make("jam/IntersectionDiscrete-v1", render_mode="rgb_array", **FAST)
     steps = []
 
     def callback(obs_t, obs_tp1, action, rew, terminated, truncated, info):

@@ -21,7 +21,7 @@ from gymnasium import spaces
 from hypothesis import HealthCheck, Phase, assume, given, settings
 from hypothesis import strategies as st
 
-from envs import LayoutConfig, TrafficConfig, intersection_v0
+from envs import LayoutConfig, TrafficConfig, intersection_v1
 from envs.intersection_env import IntersectionEnv
 
 # ci: no shrink phase (shrinking a failure here took over 5 minutes); the unshrunk failing example is printed
@@ -161,7 +161,7 @@ def test_gym_env_over_the_config_space(layout, traffic, options, seed, reset_see
        num_agents=st.integers(1, 3))
 def test_pettingzoo_env_over_the_config_space(layout, traffic, options, seed, reset_seeds, num_agents):
     del options["episodes_per_world"]  # every ParallelEnv reset builds a fresh world
-    env = build(intersection_v0.parallel_env, world={"layout": layout, "traffic": traffic}, num_agents=num_agents,
+    env = build(intersection_v1.parallel_env, world={"layout": layout, "traffic": traffic}, num_agents=num_agents,
                 **options)
     rng = np.random.default_rng(seed)
 

@@ -275,7 +275,7 @@ def test_every_seed_gives_an_episode(traffic):
     and a saturated junction, must always place the learner."""
     import gymnasium as gym
 
-    env = gym.make("jam/Intersection-v0", world={"traffic": TrafficConfig.preset(traffic).to_dict()},
+    env = gym.make("jam/Intersection-v1", world={"traffic": TrafficConfig.preset(traffic).to_dict()},
                    observe_raster=False)
     seeds = [8, 219, *range(0, 40 if traffic == "default" else 12)]
     for s in seeds:
@@ -291,4 +291,11 @@ def test_a_start_that_cannot_fit_is_an_error_at_construction():
     import gymnasium as gym
 
     with pytest.raises(ValueError, match="ego_start_distance_m"):
-        gym.make("jam/Intersection-v0", ego_start_distance_m=80.0)
+        gym.make("jam/Intersection-v1", ego_start_distance_m=80.0)
+
+
+def test_the_v0_ids_say_to_use_v1():
+    import gymnasium as gym
+
+    with pytest.raises(gym.error.DeprecatedEnv, match="jam/Intersection-v1"):
+        gym.make("jam/Intersection-v0")

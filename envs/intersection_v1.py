@@ -1,4 +1,4 @@
-"""PettingZoo environment ``jam/intersection-v0``: several learning vehicles cross the junction
+"""PettingZoo environment ``jam/intersection-v1``: several learning vehicles cross the junction
 among scripted traffic and pedestrians.
 
 Module conventions of PettingZoo: :func:`parallel_env` builds the native :class:`raw_env`
@@ -52,14 +52,14 @@ class MultiIntersectionConfig(IntersectionConfig):
 
 
 class raw_env(ParallelEnv):  # noqa: N801  (PettingZoo's module convention)
-    metadata = {"name": "jam/intersection-v0", "render_modes": ["rgb_array", "human"], "render_fps": 2,
+    metadata = {"name": "jam/intersection-v1", "render_modes": ["rgb_array", "human"], "render_fps": 2,
                 "is_parallelizable": True}
 
     def __init__(self, render_mode: str | None = None, **config: Any):
         self.config = cfg = MultiIntersectionConfig.from_dict(config)
         self.render_mode = check_render_mode(render_mode, self.metadata)
         self.metadata = {**self.metadata, "render_fps": render_fps(cfg.policy_hz)}
-        self._window = human_window(self.render_mode, "jam/intersection-v0")
+        self._window = human_window(self.render_mode, "jam/intersection-v1")
         self.possible_agents = [f"vehicle_{i}" for i in range(cfg.num_agents)]
         self.agents: list[str] = []
         obs_space = observation_space(cfg.world, cfg.max_agents, cfg.observe_raster)

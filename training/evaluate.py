@@ -42,6 +42,17 @@ __all__ = ["evaluate", "TABLE1_METRICS", "OFFROAD_K", "KS"]
 KS = tuple(range(1, 16))
 TABLE1_METRICS = ("minADE_1", "minADE_5", "minADE_10", "minADE_15", "minFDE_1", "minFDE_5", "minFDE_10",
                   "minFDE_15", "missrate_5_2", "missrate_10_2", "offroad_rate")
+#: the paper's Table I on the nuScenes prediction challenge split (Messaoud et al. 2020), the
+#: benchmark this one stands in for; None where the paper reports no value
+PAPER_TABLE1: dict[str, tuple[float | None, ...]] = {
+    "cv": (4.61, 4.61, 4.61, 4.61, 11.21, 11.21, 11.21, 11.21, 0.91, 0.91, 0.14),
+    "oracle": (3.69, 3.69, 3.69, 3.69, 9.06, 9.06, 9.06, 9.06, 0.88, 0.88, 0.12),
+    "mtp": (4.42, 2.22, 1.74, 1.55, 10.36, 4.83, 3.54, 3.05, 0.74, 0.67, 0.25),
+    "multipath": (4.43, 1.78, 1.55, 1.52, 10.16, 3.62, 2.93, 2.89, 0.78, 0.76, 0.36),
+    "covernet": (None, 2.62, 1.92, None, 11.36, None, None, None, 0.76, 0.64, 0.13),
+    "mha-jam": (3.77, 1.85, 1.24, 1.03, 8.65, 3.85, 2.23, 1.67, 0.60, 0.46, 0.10),
+    "mha-jam-offroad": (3.69, 1.81, 1.24, 1.03, 8.57, 3.72, 2.21, 1.70, 0.59, 0.45, 0.07),
+}
 _HEADERS = ("MinADE_1", "MinADE_5", "MinADE_10", "MinADE_15", "MinFDE_1", "MinFDE_5", "MinFDE_10", "MinFDE_15",
             "MissRate_5,2", "MissRate_10,2", "Off-road rate")
 #: the off-road entry Table I reports (``curves[model][f"offroad_{OFFROAD_K}"]``): ``"all"``, every
@@ -209,8 +220,9 @@ def _markdown(rep: dict) -> str:
     sp = rep["splits"]
     over = ("every mode" if OFFROAD_K == "all"
             else f"the {OFFROAD_K} most likely modes (all modes of a model with fewer)")
-    lines += ["", f"Off-road rate over {over}. Best value per column in bold.", "",
-              "## Data", "", f"Targets: {describe_rule(next(iter(sp.values())))}.", "",
+    lines += ["", f"Off-road rate over {over}. Best value per column in bold.", ""]
+    lines += _paper_comparison(rep["table1"])
+    lines += ["## Data", "", f"Targets: {describe_rule(next(iter(sp.values())))}.", "",
               "| split | selection | instances | candidates | dropped | " + " | ".join(MANEUVERS) + " |",
               "|---|---|" + "---:|" * (3 + len(MANEUVERS))]
     for s, v in sp.items():
@@ -228,6 +240,35 @@ def _markdown(rep: dict) -> str:
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
     lines += ["", "![metrics against k](metrics_vs_k.png)", ""]
     return "\n".join(lines)
+
+
+def _paper_comparison(table: dict[str, dict[str, float]]) -> list[str]:
+    """How hard this benchmark is beside the one it stands in for: the paper's nuScenes rows of the
+    models evaluated here, and every model's metrics as ratios to constant velocity in the same table
+    (the paper's ratios beside ours: the comparison that holds across benchmarks)."""
+    def fmt(x):
+        return "-" if x is None else f"{x:.2f}"
+
+    rows = [n for n in table if n in PAPER_TABLE1]
+    if not rows:
+        return []
+    out = ["## Beside the paper's nuScenes Table I", "",
+           "The paper's figures on the nuScenes prediction challenge split (its Table I) for the models here:", "",
+           "| model (paper, nuScenes) | " + " | ".join(_HEADERS) + " |", "|---|" + "---:|" * len(_HEADERS)]
+    out += [f"| {n} | " + " | ".join(fmt(x) for x in PAPER_TABLE1[n]) + " |" for n in rows]
+    if "cv" in table:
+        cv, pcv = table["cv"], PAPER_TABLE1["cv"]
+        out += ["", "Each metric as a ratio to constant velocity in the same table, here / in the paper:", "",
+                "| model | " + " | ".join(_HEADERS) + " |", "|---|" + "---:|" * len(_HEADERS)]
+        for n, v in table.items():
+            p = PAPER_TABLE1.get(n)
+            cells = []
+            for i, m in enumerate(TABLE1_METRICS):
+                ours = f"{v[m] / cv[m]:.2f}" if cv[m] else "-"
+                theirs = f"{p[i] / pcv[i]:.2f}" if p is not None and p[i] is not None else "-"
+                cells.append(f"{ours} / {theirs}")
+            out.append(f"| {n} | " + " | ".join(cells) + " |")
+    return out + [""]
 
 
 def _write(out: Path, rep: dict) -> None:

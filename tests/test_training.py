@@ -481,3 +481,25 @@ def test_load_predictor_by_name_or_run_folder(data, tmp_path):
     # jam evaluate says which --models entry is at fault, with the same error type
     with pytest.raises(CheckpointError, match=r"^--models .*empty/best.pt: no such checkpoint"):
         evaluate(data, ["cv", "empty"], tmp_path / "res", runs=runs, workers=0, progress=False)
+
+
+def test_mha_jam_trains_checkpoints_resumes_and_evaluates(data, tmp_path):
+    """A tiny MHA-JAM (off-road loss on) through the same loop as the baselines: train, checkpoint,
+    resume to a longer run, evaluate beside constant velocity."""
+    cfg = {"model": {"hidden": 16, "modes": 4, "backbone": {"widths": [8, 8, 16]}}}
+    run = tmp_path / "mha"
+    out = train(data, "mha-jam-offroad", _cfg(epochs=1, **cfg), run, progress=False)
+    assert out["epochs"] == 1
+    ck = load_checkpoint(run / "last.pt", "mha-jam-offroad")
+    assert ck["model_config"]["modes"] == 4 and ck["model_config"]["offroad_weight"] > 0
+    hist = ck["state"]["history"][-1]
+    assert np.isfinite(hist["minADE_5"])
+    train(data, "mha-jam-offroad", _cfg(epochs=2, **cfg), run, resume=True, progress=False)
+    assert load_checkpoint(run / "last.pt")["state"]["epoch"] == 2
+    model, ck = load_run(run)
+    assert ck["model_name"] == "mha-jam-offroad"
+    assert jam(["evaluate", "--data", str(data), "--models", f"cv,{run}", "--out", str(tmp_path / "res"),
+                "--workers", "0", "--quiet"]) == 0
+    table = json.loads((tmp_path / "res" / "table1.json").read_text())
+    assert set(table) == {"cv", "mha-jam-offroad"}
+    assert all(np.isfinite(v) for v in table["mha-jam-offroad"].values())

@@ -503,3 +503,17 @@ def test_mha_jam_trains_checkpoints_resumes_and_evaluates(data, tmp_path):
     table = json.loads((tmp_path / "res" / "table1.json").read_text())
     assert set(table) == {"cv", "mha-jam-offroad"}
     assert all(np.isfinite(v) for v in table["mha-jam-offroad"].values())
+
+
+def test_bf16_is_chosen_by_a_measured_probe_unless_overridden(monkeypatch):
+    import predictor.mha_jam as M
+    from training.distributed import use_bf16
+
+    cpu = torch.device("cpu")
+    assert use_bf16(True, cpu) is True and use_bf16(False, cpu) is False  # the user's override wins
+    for fast in (True, False):
+        monkeypatch.setattr(M, "probe_bf16", lambda fast=fast: {"use_bf16": fast})
+        assert use_bf16("auto", cpu) is fast
+    assert train_config("default").bf16 == "auto"
+    with pytest.raises(ValueError, match="TrainConfig.bf16"):
+        train_config("default", bf16="yes")

@@ -61,8 +61,10 @@ class TrainConfig(ConfigBase):
     max_val_batches: int = 0
     channels_last: bool = True
     """Channels-last memory format for the CNN (faster convolutions on CPU and CUDA)."""
-    bf16: bool = False
-    """bfloat16 autocast for the forward pass (the loss stays float32)."""
+    bf16: bool | str = "auto"
+    """bfloat16 autocast for the forward pass (the loss stays float32): true, false, or "auto": on
+    where this machine runs it faster (CUDA with bf16 support; on a CPU, when a measured bf16 matmul
+    beats fp32 by 1.2x, as with AMX: :func:`training.distributed.use_bf16`)."""
     seed: int = 0
     log_every: int = 25
     """Optimizer steps between TensorBoard training scalars."""
@@ -87,9 +89,10 @@ class TrainConfig(ConfigBase):
             fail(cn, "select_metric", f"{self.select_metric!r} is not one of val_loss, {', '.join(metric_names())}")
         if self.schedule != "step" and self.step_epochs != 10:
             fail(cn, "step_epochs", f"applies to schedule 'step' only (schedule is {self.schedule!r})")
-        for n in ("channels_last", "bf16"):
-            if not isinstance(getattr(self, n), bool):
-                fail(cn, n, f"must be true or false, got {getattr(self, n)!r}")
+        if not isinstance(self.channels_last, bool):
+            fail(cn, "channels_last", f"must be true or false, got {self.channels_last!r}")
+        if not (isinstance(self.bf16, bool) or self.bf16 == "auto"):
+            fail(cn, "bf16", f"must be true, false or \"auto\", got {self.bf16!r}")
 
 
 def metric_names() -> list[str]:

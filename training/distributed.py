@@ -53,3 +53,21 @@ def resolve_device(device: str, local_rank: int = 0) -> torch.device:
     elif device != "cpu":
         raise ValueError(f"device {device!r}: use cpu, cuda, cuda:N or auto")
     return torch.device(device)
+
+
+def use_bf16(setting: bool | str, dev: torch.device) -> bool:
+    """Whether the forward pass runs under bf16 autocast: ``setting`` when it is a bool (the user's
+    override); for ``"auto"``, where it pays: a CUDA device that supports bf16, or a CPU whose
+    measured bf16 matmul beats fp32 by 1.2x (:func:`predictor.mha_jam.probe_bf16`: AMX machines run
+    it ~6x faster, CPUs without AMX or avx512_bf16 ~4x slower)."""
+    if isinstance(setting, bool):
+        return setting
+    if setting != "auto":
+        raise ValueError(f"bf16 must be true, false or 'auto', got {setting!r}")
+    if dev.type == "cuda":
+        return bool(torch.cuda.is_bf16_supported())
+    if dev.type != "cpu":
+        return False
+    from predictor.mha_jam import probe_bf16
+
+    return bool(probe_bf16()["use_bf16"])

@@ -58,7 +58,7 @@ from .checkpoint import (
 from .config import TRAIN_PRESETS, VAL_KS, TrainConfig, deep_merge, metric_names, train_config
 from .datagen import _atomic_write_bytes, load_manifest
 from .dataset import PredictionDataset, collate
-from .distributed import Dist, init_distributed, resolve_device
+from .distributed import Dist, init_distributed, resolve_device, use_bf16
 
 __all__ = ["train", "TrainConfig", "TRAIN_PRESETS", "train_config", "load_checkpoint", "load_run", "CheckpointError",
            "CHECKPOINT_FORMAT", "VAL_KS", "RESUMABLE_CHANGES", "dataset_fingerprint", "resolve_device"]
@@ -86,11 +86,11 @@ def _to(batch: dict[str, torch.Tensor], device: torch.device, channels_last: boo
     return out
 
 
-def _autocast(dev: torch.device, config: TrainConfig):
+def _autocast(dev: torch.device, bf16: bool):
     """The precision of the forward pass (training and validation alike): bf16 autocast when
-    ``config.bf16``, else float32. A model-specific precision choice belongs here; the loss always
-    runs outside it, on float32 outputs."""
-    return torch.autocast(dev.type, dtype=torch.bfloat16) if config.bf16 else contextlib.nullcontext()
+    ``bf16`` (``TrainConfig.bf16`` resolved by :func:`training.distributed.use_bf16`), else float32.
+    The loss always runs outside it, on float32 outputs."""
+    return torch.autocast(dev.type, dtype=torch.bfloat16) if bf16 else contextlib.nullcontext()
 
 
 def _atomic_write_text(path: Path, text: str) -> None:
@@ -188,7 +188,10 @@ def train(data: str | os.PathLike, model_name: str, config: TrainConfig, out: st
     ddp = model
     if dist.world > 1:
         ddp = torch.nn.parallel.DistributedDataParallel(model, device_ids=[dev.index] if dev.type == "cuda" else None)
-    opt = torch.optim.Adam(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    # foreach: one fused update over all parameter tensors (MHA-JAM's ~1.5M parameters in ~60 tensors:
+    # halves the optimizer step on CPU); the same arithmetic as the per-tensor loop
+    opt = torch.optim.Adam(model.parameters(), lr=config.lr, weight_decay=config.weight_decay, foreach=True)
+    bf16 = use_bf16(config.bf16, dev)
     state = {"epoch": 0, "step": 0, "best": math.inf, "best_epoch": -1, "bad_epochs": 0, "history": [],
              "schedule_epochs": config.epochs}
     if ck is not None:
@@ -210,7 +213,7 @@ def train(data: str | os.PathLike, model_name: str, config: TrainConfig, out: st
     steps_per_epoch = min(len(train_dl), config.max_train_batches or len(train_dl))
 
     run_cfg = {"model_name": model_name, "model_config": mcfg.to_dict(), "train_config": config.to_dict(),
-               "data": ident, "device": str(dev), "world_size": dist.world, "versions": versions()}
+               "data": ident, "device": str(dev), "world_size": dist.world, "bf16": bf16, "versions": versions()}
     writer = None
     if dist.main:
         out.mkdir(parents=True, exist_ok=True)
@@ -219,7 +222,7 @@ def train(data: str | os.PathLike, model_name: str, config: TrainConfig, out: st
 
         writer = SummaryWriter(str(out / "tb"), purge_step=state["step"] + 1 if ck is not None else None)
     def amp():
-        return _autocast(dev, config)
+        return _autocast(dev, bf16)
 
     t_start = time.perf_counter()
     try:

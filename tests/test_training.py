@@ -517,3 +517,38 @@ def test_bf16_is_chosen_by_a_measured_probe_unless_overridden(monkeypatch):
     assert train_config("default").bf16 == "auto"
     with pytest.raises(ValueError, match="TrainConfig.bf16"):
         train_config("default", bf16="yes")
+
+
+def test_ablate_trains_every_variant_and_head_count_resumes_and_reports(data, tmp_path, monkeypatch):
+    import training.ablate as A
+    import training.train as T
+
+    sets = {**TINY, "epochs": 1, "model": {"hidden": 16, "backbone": {"widths": [8, 8, 16]}}}
+    out = tmp_path / "abl"
+    real, calls = T.train, []
+
+    def dying(*a, **k):  # the sweep is interrupted during its fourth run
+        calls.append(a[1])
+        if len(calls) == 4:
+            raise KeyboardInterrupt
+        return real(*a, **k)
+
+    monkeypatch.setattr(T, "train", dying)
+    with pytest.raises(KeyboardInterrupt):
+        A.ablate(data, out, overrides=sets, heads=(2, 16), workers=0, progress=False)
+    done = {p.parent.name: p.stat().st_mtime_ns for p in (out / "runs").glob("*/last.pt")}
+    assert len(done) == 3
+    monkeypatch.setattr(T, "train", real)
+    rep = A.ablate(data, out, overrides=sets, heads=(2, 16), workers=0, progress=False)
+    assert {p.parent.name: p.stat().st_mtime_ns for p in (out / "runs").glob("*/last.pt")
+            if p.parent.name in done} == done  # finished runs kept, not retrained
+    assert sorted(p.name for p in (out / "runs").iterdir()) == sorted([*A.VARIANTS, "mha-jam-L2"])
+    assert set(rep["table1"]) == {*A.VARIANTS, "mha-jam-L2", "cv"} and set(rep["heads"]) == {2, 16}
+    assert all(np.isfinite(v["minADE_L"]) for v in rep["heads"].values())
+    assert "minADE_L falls as L grows" in rep["orderings"]
+    for f in ("ablation.md", "ablation.json", "ablation_cues.png", "ablation_context.png", "ablation_offroad.png",
+              "heads.png"):
+        assert (out / f).stat().st_size > 0
+    assert "Table II" in (out / "ablation.md").read_text()
+    with pytest.raises(ValueError, match="model.modes"):
+        A.ablate(data, out, overrides={**sets, "model": {"modes": 4}}, heads=(2,), progress=False)

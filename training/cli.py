@@ -163,6 +163,22 @@ def _train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _ablate(args: argparse.Namespace) -> int:
+    from .ablate import ablate
+
+    try:
+        heads = tuple(int(x) for x in args.heads.split(","))
+    except ValueError as e:
+        raise ValueError(f"--heads must be comma-separated integers, got {args.heads!r}") from e
+    rep = ablate(args.data, args.out, config=args.config, overrides=_parse_sets(args.set), device=args.device,
+                 split=args.split, heads=heads, workers=args.workers, max_instances=args.max_instances,
+                 progress=not args.quiet)
+    for what, ok in rep["orderings"].items():
+        print(f"{'holds' if ok else 'does not hold'}: {what}")
+    print(f"wrote {args.out}/ablation.md, ablation.json and figures (runs in {args.out}/runs)")
+    return 0
+
+
 def _evaluate(args: argparse.Namespace) -> int:
     from .evaluate import TABLE1_METRICS, evaluate
 
@@ -240,6 +256,19 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--max-instances", type=int, default=0, help="evaluate the first N instances only (0: all)")
     e.add_argument("--quiet", action="store_true")
     e.set_defaults(func=_evaluate)
+    a = sub.add_parser("ablate", help="the paper's ablations of MHA-JAM (variants and the number of heads): "
+                       "train (resumable), evaluate, ablation.md/json and figures")
+    a.add_argument("--data", required=True, help="dataset folder")
+    a.add_argument("--out", required=True, help="report folder (runs go to OUT/runs; a half-done sweep resumes)")
+    a.add_argument("--config", default="default", help="training preset or JSON file, as jam train")
+    a.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a TrainConfig field, as jam train")
+    a.add_argument("--heads", default="1,4,8,12,16,20", help="the L of the heads sweep")
+    a.add_argument("--split", default="test", help="the split evaluated")
+    a.add_argument("--device", default="cpu")
+    a.add_argument("--workers", type=int, default=2, help="DataLoader worker processes of the evaluation")
+    a.add_argument("--max-instances", type=int, default=0, help="evaluate the first N instances only (0: all)")
+    a.add_argument("--quiet", action="store_true")
+    a.set_defaults(func=_ablate)
     return p
 
 

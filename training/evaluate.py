@@ -127,14 +127,18 @@ class _Indexed(torch.utils.data.Dataset):
 
 def evaluate(data: str | os.PathLike, models: list[str], out: str | os.PathLike, *, split: str = "test",
              runs: str | os.PathLike = "runs", device: str = "cpu", batch_size: int = 64, workers: int = 2,
-             max_instances: int = 0, progress: bool = True) -> dict[str, Any]:
-    """Score ``models`` on ``split`` and write the report into ``out``; returns the report dict."""
+             max_instances: int = 0, progress: bool = True, ks: tuple[int, ...] = KS) -> dict[str, Any]:
+    """Score ``models`` on ``split`` and write the report into ``out``; returns the report dict.
+    ``ks``: the k of the curves (default 1..15; Table I needs 1, 5, 10 and 15)."""
     from tqdm import tqdm
 
     if split not in SPLITS:
         raise ValueError(f"--split {split!r} does not exist; splits: {', '.join(SPLITS)}")
     if not models:
         raise ValueError("--models: name at least one model (cv, oracle, or a run)")
+    if not (set(KS) <= set(ks) and all(isinstance(k, int) and k >= 1 for k in ks)):
+        raise ValueError(f"ks must be positive integers including 1..15, got {ks!r}")
+    ks = tuple(sorted(set(ks)))
     if batch_size < 1 or workers < 0 or max_instances < 0:
         raise ValueError("--batch-size must be >= 1, --workers and --max-instances >= 0")
     dev = resolve_device(device)
@@ -169,7 +173,7 @@ def evaluate(data: str | os.PathLike, models: list[str], out: str | os.PathLike,
                 o = e.predict(batch)
                 # rank by logits where a model has them: a float32 softmax over many modes can round to ties
                 traj, probs = o["traj"].cpu().numpy(), mode_scores(o).cpu().numpy()
-                m = per_instance_topk(traj, probs, gt, KS) | per_instance_offroad(offroad(idx, traj), probs, KS)
+                m = per_instance_topk(traj, probs, gt, ks) | per_instance_offroad(offroad(idx, traj), probs, ks)
                 acc = per.setdefault(e.name, {})
                 for k, v in m.items():
                     acc.setdefault(k, []).append(v)

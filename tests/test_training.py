@@ -552,3 +552,23 @@ def test_ablate_trains_every_variant_and_head_count_resumes_and_reports(data, tm
     assert "Table II" in (out / "ablation.md").read_text()
     with pytest.raises(ValueError, match="model.modes"):
         A.ablate(data, out, overrides={**sets, "model": {"modes": 4}}, heads=(2,), progress=False)
+
+
+def test_visualize_draws_attention_figures(data, tmp_path):
+    cfg = {"model": {"hidden": 16, "modes": 6, "backbone": {"widths": [8, 8, 16]}}}
+    run = tmp_path / "mha"
+    train(data, "mha-jam", _cfg(epochs=1, **cfg), run, progress=False)
+    out = tmp_path / "vis"
+    assert jam(["visualize", "--run", str(run), "--data", str(data), "--out", str(out), "--count", "2",
+                "--max-instances", "40", "--quiet"]) == 0
+    summary = json.loads((out / "attention.json").read_text())
+    assert len(summary["figures"]) == 2 and all(Path(f).stat().st_size > 0 for f in summary["figures"])
+    assert (out / "mean_attention.png").stat().st_size > 0
+    total = sum(g["modes"] for g in summary["mean_attention"].values())
+    assert total == min(40, summary["instances"]) * 6  # every mode of every instance lands in one group
+    for g in summary["mean_attention"].values():
+        if g["modes"]:
+            assert abs(np.sum(g["map"]) - 1.0) < 1e-4  # a mean of distributions over the cells
+    mtp = tmp_path / "mtp"
+    train(data, "mtp", _cfg(epochs=1), mtp, progress=False)
+    assert jam(["visualize", "--run", str(mtp), "--data", str(data), "--out", str(out), "--quiet"]) == 2

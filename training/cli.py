@@ -179,6 +179,19 @@ def _ablate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _visualize(args: argparse.Namespace) -> int:
+    from .visualize import visualize
+
+    try:
+        chosen = [int(x) for x in args.instances.split(",")] if args.instances else None
+    except ValueError as e:
+        raise ValueError(f"--instances must be comma-separated integers, got {args.instances!r}") from e
+    summary = visualize(args.run, args.data, args.out, split=args.split, instances=chosen, count=args.count,
+                        device=args.device, max_instances=args.max_instances, progress=not args.quiet)
+    print(f"wrote {len(summary['figures'])} instance figures, mean_attention.png and attention.json to {args.out}")
+    return 0
+
+
 def _evaluate(args: argparse.Namespace) -> int:
     from .evaluate import TABLE1_METRICS, evaluate
 
@@ -269,6 +282,19 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--max-instances", type=int, default=0, help="evaluate the first N instances only (0: all)")
     a.add_argument("--quiet", action="store_true")
     a.set_defaults(func=_ablate)
+    v = sub.add_parser("visualize", help="MHA-JAM's attention: the top-5 predictions beside each mode's attention "
+                       "map (the paper's Fig. 5) and the mean attention per maneuver (Fig. 6)")
+    v.add_argument("--run", required=True, help="run folder of an MHA-JAM model (or a variant)")
+    v.add_argument("--data", required=True, help="dataset folder")
+    v.add_argument("--out", required=True, help="folder for the figures")
+    v.add_argument("--split", default="test")
+    v.add_argument("--instances", help="comma-separated instance indices to draw (default: --count chosen over "
+                   "the maneuvers)")
+    v.add_argument("--count", type=int, default=4)
+    v.add_argument("--max-instances", type=int, default=0, help="mean maps over the first N instances (0: all)")
+    v.add_argument("--device", default="cpu")
+    v.add_argument("--quiet", action="store_true")
+    v.set_defaults(func=_visualize)
     return p
 
 

@@ -572,3 +572,16 @@ def test_visualize_draws_attention_figures(data, tmp_path):
     mtp = tmp_path / "mtp"
     train(data, "mtp", _cfg(epochs=1), mtp, progress=False)
     assert jam(["visualize", "--run", str(mtp), "--data", str(data), "--out", str(out), "--quiet"]) == 2
+
+
+def test_the_paper_preset_gives_mha_jam_the_papers_trunk_and_input():
+    from predictor.registry import build_model
+
+    cfg = train_config("paper", "mha-jam")
+    assert cfg.raster == {"meters_per_pixel": 0.1}
+    model = build_model("mha-jam", cfg.model)
+    assert model.config.backbone.kind == "resnet50" and model.config.backbone.resnet_stages == 2
+    assert tuple(model.config.input_size) == (224, 224)
+    assert train_config("paper", "mtp").model == {"backbone": {"kind": "resnet50"}}  # other families untouched
+    # an explicit setting still wins over the preset's
+    assert train_config("paper", "mha-jam", model={"input_size": [448, 448]}).model["input_size"] == [448, 448]

@@ -68,14 +68,14 @@ def ablate(data: str | os.PathLike, out: str | os.PathLike, *, config: str = "de
 
     if not heads or any(not isinstance(L, int) or L < 1 for L in heads):
         raise ValueError(f"--heads must be positive integers, got {heads!r}")
-    base = train_config(config, **(overrides or {}))
+    base = train_config(config, "mha-jam", **(overrides or {}))
     if "modes" in base.model:
         raise ValueError("model.modes is what the sweep varies: leave it out of --set (use --heads)")
     out = Path(out)
     runs_dir = out / "runs"
     plan = ablation_runs(tuple(heads))
     for i, (name, model, model_over) in enumerate(plan):
-        cfg = train_config(config, **{**(overrides or {}), "model": {**base.model, **model_over}})
+        cfg = train_config(config, model, **{**(overrides or {}), "model": {**base.model, **model_over}})
         run = runs_dir / name
         if _finished(run, cfg):
             if progress:

@@ -154,7 +154,7 @@ def _parse_sets(pairs: list[str] | None) -> dict:
 def _train(args: argparse.Namespace) -> int:
     from .train import train, train_config
 
-    cfg = train_config(args.config, **_parse_sets(args.set))
+    cfg = train_config(args.config, args.model, **_parse_sets(args.set))
     out = args.out or f"runs/{args.model}"
     summary = train(args.data, args.model, cfg, out, device=args.device, resume=args.resume or False,
                     progress=not args.quiet)

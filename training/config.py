@@ -113,12 +113,24 @@ TRAIN_PRESETS: dict[str, dict[str, Any]] = {
 }
 
 
-def train_config(name_or_path: str, **overrides: Any) -> TrainConfig:
+#: model settings a preset implies for a family of models (registered names starting with the key):
+#: the paper's MHA-JAM cuts ResNet-50 after conv3_x on a 224x224 resize of the 0.1 m/px raster
+PRESET_MODEL_OVERRIDES: dict[str, dict[str, dict[str, Any]]] = {
+    "paper": {"mha-": {"backbone": {"kind": "resnet50", "resnet_stages": 2}, "input_size": [224, 224]}},
+}
+
+
+def train_config(name_or_path: str, model_name: str | None = None, **overrides: Any) -> TrainConfig:
     """A preset by name, or a JSON file of TrainConfig fields, with ``overrides`` on top. A dict
     override merges into the config's dict field (recursively): ``--config paper --set
-    raster.fade_history=false`` keeps the paper's 0.1 m/px."""
+    raster.fade_history=false`` keeps the paper's 0.1 m/px. With ``model_name``, a preset's settings
+    for that model's family come in too (:data:`PRESET_MODEL_OVERRIDES`: ``--config paper`` gives
+    MHA-JAM the paper's trunk and input), under the overrides."""
     if name_or_path in TRAIN_PRESETS:
         data = json.loads(json.dumps(TRAIN_PRESETS[name_or_path]))
+        for prefix, model in PRESET_MODEL_OVERRIDES.get(name_or_path, {}).items():
+            if model_name is not None and model_name.startswith(prefix):
+                data = deep_merge(data, {"model": json.loads(json.dumps(model))})
     elif name_or_path.endswith(".json") or os.path.sep in name_or_path:
         p = Path(name_or_path)
         if not p.is_file():

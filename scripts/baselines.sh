@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Reproduce results/nuscenes: the paper's baselines on the nuscenes preset (32,186 / 8,560 / 9,041
 # instances), Table I on test and on test_unseen (layouts never seen in training).
-# About 1.5 hours on 2 CPU cores; pass a device to use a GPU: bash scripts/baselines.sh cuda
+# About 2 hours on 2 idle CPU cores; pass a device to use a GPU: bash scripts/baselines.sh cuda
 set -euo pipefail
 cd "$(dirname "$0")/.."
 DEVICE=${1:-cpu}

@@ -22,15 +22,16 @@ __all__ = ["gaussian_params", "bivariate_nll", "offroad_distance", "best_mode_lo
 _LOG_2PI = math.log(2.0 * math.pi)
 
 
-def gaussian_params(raw: torch.Tensor, sigma_min: float, rho_limit: float) -> torch.Tensor:
+def gaussian_params(raw: torch.Tensor, sigma_min: float, rho_limit: float, scale: float = 1.0) -> torch.Tensor:
     """``raw`` [..., 5] -> ``(mu_x, mu_y, sigma_x, sigma_y, rho)`` [..., 5], computed in float32
-    (or float64 when ``raw`` is): ``sigma = softplus(raw) + sigma_min`` (m; strictly positive,
-    softplus rather than exp so a large raw value cannot overflow), ``rho = rho_limit * tanh(raw)``
-    with ``rho_limit < 1`` so |rho| < 1 strictly. Sigma is a standard deviation, not its inverse."""
+    (or float64 when ``raw`` is): ``mu = scale * raw``, ``sigma = scale * softplus(raw) + sigma_min``
+    (m; strictly positive, softplus rather than exp so a large raw value cannot overflow),
+    ``rho = rho_limit * tanh(raw)`` with ``rho_limit < 1`` so |rho| < 1 strictly. Sigma is a
+    standard deviation, not its inverse. ``scale``: the unit (m) the network predicts in."""
     if raw.dtype not in (torch.float32, torch.float64):
         raw = raw.float()
-    mu = raw[..., :2]
-    sigma = F.softplus(raw[..., 2:4]) + sigma_min
+    mu = raw[..., :2] * scale
+    sigma = F.softplus(raw[..., 2:4]) * scale + sigma_min
     rho = rho_limit * torch.tanh(raw[..., 4:5])
     return torch.cat((mu, sigma, rho), -1)
 

@@ -121,6 +121,10 @@ class MHAJAMConfig(ConfigBase):
     """MHA-JAM (JAH): a fully connected layer mixes all heads' outputs for every mode."""
     sigma_min: float = 0.05
     """Floor of the predicted standard deviations (m)."""
+    output_scale_m: float = 10.0
+    """Positions and standard deviations are predicted in units of this many metres (the decoder's
+    bounded LSTM states then reach a 6 s future of 50 m with weights of order one; at 1 the means of
+    a single batch barely fit in hundreds of steps while the NLL inflates the sigmas instead)."""
     rho_limit: float = 0.99
     """rho = rho_limit * tanh(.) so |rho| < 1 strictly."""
     cls_weight: float = 1.0
@@ -156,7 +160,7 @@ class MHAJAMConfig(ConfigBase):
             _fail(cn, "context", f"{self.context!r} is not one of {', '.join(_CONTEXTS)}")
         if not isinstance(self.joint_heads, bool):
             _fail(cn, "joint_heads", f"must be true or false, got {self.joint_heads!r}")
-        self._positive("sigma_min")
+        self._positive("sigma_min", "output_scale_m")
         self._range("rho_limit", 0.0, 1.0)
         if self.rho_limit >= 1.0:
             _fail(cn, "rho_limit", "must be below 1 (|rho| < 1 strictly)")
@@ -459,7 +463,8 @@ class MHAJAM(nn.Module):
             A = self.mix(A.reshape(B, -1)).view(B, L, -1)
         z = torch.cat((hT[:, None].expand(-1, L, -1).to(A.dtype), A), -1)  # [B, L, zdim]
         hdec = self.decoder(z.reshape(B * L, -1), c.future_steps)  # [B L, F, H]
-        gauss = gaussian_params(self.out(hdec), c.sigma_min, c.rho_limit).view(B, L, c.future_steps, 5)
+        gauss = gaussian_params(self.out(hdec), c.sigma_min, c.rho_limit,
+                                scale=c.output_scale_m).view(B, L, c.future_steps, 5)
         logits = self.prob(z.reshape(B, -1))
         logits = logits if logits.dtype in (torch.float32, torch.float64) else logits.float()
         out.update({"traj": gauss[..., :2], "logits": logits, "probs": logits.softmax(-1), "gauss": gauss,

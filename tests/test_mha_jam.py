@@ -380,3 +380,39 @@ def test_bf16_probe_reports_both_rates():
         out = m(batch())
     assert out["gauss"].dtype == torch.float32 and out["probs"].dtype == torch.float32
     check_out(out, 3)
+
+
+def test_mha_jam_fits_one_fixed_batch():
+    """The means must fit, not only the sigmas grow: on a fixed batch the best mode's ADE falls far."""
+    from predictor.registry import build_model
+
+    torch.manual_seed(0)
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        g = torch.Generator().manual_seed(0)
+        t = torch.arange(1, 13, dtype=torch.float32)[:, None] * 0.5
+        fut = torch.stack([torch.cat((0 * t, 5 * t), 1), torch.cat((0.3 * t ** 2, 8 * t), 1),
+                           torch.cat((-0.4 * t ** 2, 6 * t), 1), torch.cat((0 * t, 0.5 * t), 1)])
+        B = 4
+        batch = {"raster": torch.randint(0, 256, (B, 9, 32, 32), dtype=torch.uint8, generator=g),
+                 "history": torch.randn(B, 5, 5, generator=g), "future": fut,
+                 "neighbours": torch.zeros(B, 0, 5, 5), "neighbour_mask": torch.zeros(B, 0, 5, dtype=torch.bool),
+                 "neighbour_class": torch.zeros(B, 0, dtype=torch.int64),
+                 "neighbour_cell": torch.zeros(B, 0, 2, dtype=torch.int64), "distance": torch.zeros(B, 32, 32)}
+        m = build_model("mha-jam", {"hidden": 32, "modes": 4, "backbone": {"widths": [8, 8, 8]}})
+        opt = torch.optim.Adam(m.parameters(), lr=1e-2)
+
+        def ade():
+            with torch.no_grad():
+                return float((m(batch)["traj"] - fut[:, None]).norm(dim=-1).mean(-1).min(1).values.mean())
+
+        start = ade()
+        for _ in range(200):
+            loss = m.loss(m(batch), batch)["loss"]
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        assert ade() < 0.35 * start
+    finally:
+        torch.set_num_threads(n)

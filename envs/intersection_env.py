@@ -139,6 +139,19 @@ def human_window(render_mode: str | None, title: str):
     return HumanWindow(title)
 
 
+def render_env(env, highlight: int | None = None) -> np.ndarray | None:
+    """``env.render()`` of either env: None without a render mode or a world; else the frame of the
+    whole junction (``highlight``: a vehicle slot drawn with its route), returned ("rgb_array") or
+    drawn in the human window (see :func:`show_frame`). The renderer is built once per world."""
+    if env.render_mode is None or env.world is None:
+        return None
+    if env._renderer is None:
+        from .render import FrameRenderer
+
+        env._renderer = FrameRenderer(env.world)
+    return show_frame(env, env._renderer.render(highlight=highlight, route_of=highlight))
+
+
 def show_frame(env, frame: np.ndarray) -> np.ndarray | None:
     """What ``env.render()`` returns for ``frame``: the frame itself, or None once it is drawn in
     the human window at ``env.metadata["render_fps"]``."""
@@ -386,14 +399,8 @@ class IntersectionEnv(gym.Env):
     def render(self):
         """"rgb_array": the frame [H, W, 3] uint8; "human": draws it in the window (also done by
         every reset and step) and returns None; no render_mode: None."""
-        if self.render_mode is None or self.world is None:
-            return None
-        if self._renderer is None:
-            from .render import FrameRenderer
-
-            self._renderer = FrameRenderer(self.world)
-        slot = self._learner.slot if self.world.active[self._learner.slot] else None
-        return show_frame(self, self._renderer.render(highlight=slot, route_of=slot))
+        live = self.world is not None and self.world.active[self._learner.slot]
+        return render_env(self, self._learner.slot if live else None)
 
     def close(self) -> None:
         self._renderer = None

@@ -31,8 +31,8 @@ from .intersection_env import (
     check_render_mode,
     fresh_world,
     human_window,
+    render_env,
     render_fps,
-    show_frame,
 )
 from .observations import build_observation, observation_space
 from .world import World
@@ -131,13 +131,7 @@ class raw_env(ParallelEnv):  # noqa: N801  (PettingZoo's module convention)
     def render(self):
         """"rgb_array": the frame [H, W, 3] uint8; "human": draws it in the window (also done by
         every reset and step) and returns None; no render_mode: None."""
-        if self.render_mode is None or self.world is None:
-            return None
-        if self._renderer is None:
-            from .render import FrameRenderer
-
-            self._renderer = FrameRenderer(self.world)
-        return show_frame(self, self._renderer.render())
+        return render_env(self)
 
     def close(self) -> None:
         self._renderer = None

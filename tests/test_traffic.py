@@ -152,7 +152,6 @@ def test_traffic_never_stands_still_longer_than_a_red(random_layout, seed):
     V = w.V
     bound = (w.signals.longest_red_s + 5.0) if w.layout.config.signalized else 15.0
     still = longest = 0.0
-    moved = 0
     for _ in range(600):  # 300 s
         w.step(5)
         act = w.active[:V]
@@ -162,9 +161,8 @@ def test_traffic_never_stands_still_longer_than_a_red(random_layout, seed):
             still = 0.0
         longest = max(longest, still)
     r = traffic_report(w)
-    moved = r.vehicles
     assert longest <= bound, f"every vehicle stood still for {longest} s (bound {bound:.1f} s)"
-    assert moved > 20  # and traffic went through
+    assert r.vehicles > 20  # and traffic went through
     assert r.turned_away == 0
 
 
@@ -196,7 +194,8 @@ def test_demand_is_per_lane_and_arrivals_that_find_no_room_wait():
     c = w.traffic_counts
     assert w.active[: w.V].sum() == 4  # every slot in use ...
     assert w.waiting_vehicles > 0  # ... so arrivals wait to enter, none lost
-    assert c["arrivals"] == w.waiting_vehicles + w._next_id + c["turned_away"] - 0
+    # every arrival entered (an agent id each: no pedestrians here), waits, or was turned away
+    assert c["arrivals"] == w._next_id + w.waiting_vehicles + c["turned_away"]
     r = traffic_report(w)
     assert r.mean_delay_s > r.completed_delay_s  # the waiting vehicles' delay counts
 

@@ -29,7 +29,7 @@ __all__ = ["visualize", "raster_rgb", "SPEED_SPLIT_MPS"]
 
 SPEED_SPLIT_MPS = 6.0
 GROUPS = ("straight (low speed)", "straight (high speed)", "left", "right", "stopped")
-#: BGR-free RGB colours of the top-5 modes, most probable first
+#: RGB colours of the top-5 modes, most probable first
 MODE_COLOURS = ((230, 60, 60), (250, 160, 30), (240, 220, 40), (60, 160, 250), (190, 90, 230))
 
 

@@ -10,7 +10,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from .config import VEHICLE_CLASSES, ConfigBase, WorldConfig, _fail
+from .config import PEDESTRIAN, VEHICLE_CLASSES, ConfigBase, WorldConfig, _fail
 from .layout import TURN_NAMES
 from .observations import build_observation, observation_space
 from .world import STEER_MAX, World
@@ -38,6 +38,12 @@ class IntersectionConfig(ConfigBase):
     accel_range: tuple[float, float] = (-6.0, 3.0)
     ego_route: str = "random"
     """"random", "left", "straight" or "right"."""
+    ego_arm: int | str = "random"
+    """The arm the ego starts on: "random", "minor" (an arm off the major road: at an unsignalized
+    junction the stop-controlled approach), "major", or an arm index."""
+    ego_driver: str = "policy"
+    """"policy": the actions drive the ego. "scripted": the traffic's own driver model drives it
+    (the rule-based baseline in the ego seat); actions are checked and then ignored."""
     ego_class: int = 0
     """0 car, 1 van, 2 truck."""
     ego_start_speed_mps: float = 6.0
@@ -46,6 +52,12 @@ class IntersectionConfig(ConfigBase):
     max_agents: int = 16
     """N, the number of nearest agents whose histories are observed."""
     observe_raster: bool = True
+    neighbour_inputs: int = 0
+    """K > 0: add ``obs["neighbour_inputs"]``, the prediction inputs of the K nearest vehicles as the
+    datasets build them (see :func:`envs.observations.observation_space`), for a policy that runs a
+    trajectory predictor on them (``agents.feature.PredictionFeature``). 0: off."""
+    neighbour_inputs_max_neighbours: int = 24
+    """Nn, the neighbours kept in each of those inputs (the datasets' ``max_neighbours``)."""
     max_episode_s: float = 40.0
     episodes_per_world: int = 16
     """A fresh world (new traffic; a new layout if ``world.random_layout``) is built by
@@ -85,6 +97,15 @@ class IntersectionConfig(ConfigBase):
         if self.ego_route not in ROUTES:
             _fail(cn, "ego_route", f"must be one of {ROUTES}, got {self.ego_route!r}")
         self._int_range("ego_class", 0, len(VEHICLE_CLASSES) - 1)
+        arm = self.ego_arm
+        if isinstance(arm, bool) or not (arm in ("random", "minor", "major") or (isinstance(arm, int) and arm >= 0)):
+            _fail(cn, "ego_arm", f"must be 'random', 'minor', 'major' or an arm index >= 0, got {arm!r}")
+        if isinstance(arm, int) and not self.world.random_layout and arm >= self.world.layout.num_arms:
+            _fail(cn, "ego_arm", f"{arm} is not an arm of a {self.world.layout.num_arms}-arm layout")
+        if self.ego_driver not in ("policy", "scripted"):
+            _fail(cn, "ego_driver", f"must be 'policy' or 'scripted', got {self.ego_driver!r}")
+        self._int_range("neighbour_inputs", 0, 64)
+        self._int_range("neighbour_inputs_max_neighbours", 1, 512)
         # the start lies on the ego's inbound lane, between the arm end and the stop line (random
         # layouts draw arms of 50 m or more; the stop line lies a crosswalk and 1 m outside the mouth)
         lay = self.world.layout
@@ -176,7 +197,8 @@ def align_to_sample(world: World, learners: list[Learner]) -> None:
     progress and contact baselines start there."""
     k = (-world.step_count) % world.config.steps_per_sample
     for ln in learners:
-        world.command(ln.slot, 0.0, 0.0)
+        if world.external[ln.slot]:  # (a scripted ego drives itself)
+            world.command(ln.slot, 0.0, 0.0)
     world.step(k if k else world.config.steps_per_sample)
     for ln in learners:
         ln.s_prev = float(world.s[ln.slot])
@@ -202,8 +224,15 @@ class Learner:
         routes = np.arange(len(L.veh))
         if cfg.ego_route != "random":
             routes = routes[L.route_turn == TURN_NAMES.index(cfg.ego_route)]
+        if cfg.ego_arm != "random":
+            arms = L.route_entry_arm[routes]
+            if isinstance(cfg.ego_arm, int):
+                routes = routes[arms == cfg.ego_arm]
+            else:
+                routes = routes[np.isin(arms, L.major_arms) == (cfg.ego_arm == "major")]
         if len(routes) == 0:
-            raise ValueError(f"IntersectionConfig.ego_route: this layout has no {cfg.ego_route!r} route")
+            raise ValueError(f"IntersectionConfig.ego_route / ego_arm: this layout has no {cfg.ego_route!r} route "
+                             f"from arm {cfg.ego_arm!r}")
         auto = cfg.action_mode == "discrete"
         length = VEHICLE_CLASSES[cfg.ego_class][1]
         for _ in range(60):
@@ -218,6 +247,8 @@ class Learner:
                     slot = world.spawn_vehicle(int(r), cls=cfg.ego_class, s=float(s), speed=cfg.ego_start_speed_mps,
                                                external=True, auto_steer=auto)
                     if slot >= 0:
+                        if cfg.ego_driver == "scripted":
+                            world.release(slot)
                         self._start(world, slot)
                         return
             world.step(world.config.steps_per_sample)  # every lane is queued back to its end: let traffic move
@@ -239,6 +270,7 @@ class Learner:
 
     def command(self, world: World, action) -> None:
         cfg = self.cfg
+        scripted = cfg.ego_driver == "scripted"
         if cfg.action_mode == "discrete":
             a = np.asarray(action)
             if a.shape not in ((), (1,)) or not np.issubdtype(a.dtype, np.integer):
@@ -246,13 +278,16 @@ class Learner:
             k = int(a.reshape(()))
             if not 0 <= k < len(cfg.discrete_accels):
                 raise ValueError(f"action must be an integer in [0, {len(cfg.discrete_accels)}), got {k}")
-            world.command(self.slot, cfg.discrete_accels[k], 0.0)
+            if not scripted:
+                world.command(self.slot, cfg.discrete_accels[k], 0.0)
             return
         a = np.asarray(action, dtype=np.float64)
         if a.shape != (2,):
             raise ValueError(f"action must have shape (2,) = [acceleration, steering], got shape {a.shape}")
         if not np.isfinite(a).all():
             raise ValueError(f"action must be finite, got {a.tolist()}")
+        if scripted:
+            return
         lo, hi = cfg.accel_range
         world.command(self.slot, float(np.clip(a[0], lo, hi)), float(np.clip(a[1], -STEER_MAX, STEER_MAX)))
 
@@ -262,7 +297,10 @@ class Learner:
         i = self.slot
         new = world.contacts[self.n_contacts:]
         self.n_contacts = len(world.contacts)
-        collided = any(self.agent_id in (c[1], c[2]) for c in new)
+        others = [c[4] if c[1] == self.agent_id else c[3] for c in new if self.agent_id in (c[1], c[2])]
+        collided = bool(others)
+        hit_ped = any(int(world.cls[j]) == PEDESTRIAN for j in others)
+        hit_veh = any(int(world.cls[j]) != PEDESTRIAN for j in others)
         offroad_m = world.offroad_distance(i)
         offroad = offroad_m > cfg.offroad_tolerance_m
         s = float(world.s[i])
@@ -279,14 +317,15 @@ class Learner:
         }
         terminated = collided or offroad or arrived
         info = {**{f"reward_{k}": v for k, v in terms.items()}, "progress_m": progress,
-                "speed_mps": float(world.speed[i]), "collided": collided, "offroad": offroad, "arrived": arrived,
-                "route": self.route_id}
+                "speed_mps": float(world.speed[i]), "collided": collided, "collided_vehicle": hit_veh,
+                "collided_pedestrian": hit_ped, "offroad": offroad, "arrived": arrived, "route": self.route_id}
         return float(sum(terms.values())), terminated, info
 
     def reset_info(self) -> dict[str, Any]:
         """The step info's keys with neutral values (numbers only, so wrappers can tensorize it)."""
         return {**{f"reward_{k}": 0.0 for k in REWARD_TERMS}, "progress_m": 0.0, "speed_mps": 0.0,
-                "collided": False, "offroad": False, "arrived": False, "route": self.route_id}
+                "collided": False, "collided_vehicle": False, "collided_pedestrian": False, "offroad": False,
+                "arrived": False, "route": self.route_id}
 
 
 class IntersectionEnv(gym.Env):
@@ -319,7 +358,8 @@ class IntersectionEnv(gym.Env):
     acceleration.
 
     **Info** (numbers only, so vector and TorchRL wrappers can stack it): the reward terms,
-    ``progress_m``, ``speed_mps``, ``collided``, ``offroad``, ``arrived`` and ``route`` (index into
+    ``progress_m``, ``speed_mps``, ``collided`` (with ``collided_vehicle`` and ``collided_pedestrian``
+    saying with what), ``offroad``, ``arrived`` and ``route`` (index into
     ``envs.layout.TURN_NAMES``: 0 left, 1 straight, 2 right).
 
     **Episode end**: *terminated* on a collision (a pymunk contact with any agent), going off-road
@@ -351,7 +391,7 @@ class IntersectionEnv(gym.Env):
         self.metadata = {**self.metadata, "render_fps": render_fps(cfg.policy_hz)}
         self._window = human_window(self.render_mode, "jam/Intersection-v1")
         self.action_space = action_space(cfg)
-        self.observation_space = observation_space(cfg.world, cfg.max_agents, cfg.observe_raster)
+        self.observation_space = observation_space(cfg)
         self.world: World | None = None
         self._learner = Learner(cfg)
         self._renderer = None
@@ -394,7 +434,7 @@ class IntersectionEnv(gym.Env):
         return obs, reward, terminated, truncated, info
 
     def _observe(self) -> dict[str, np.ndarray]:
-        return build_observation(self.world, self._learner.slot, self.config.max_agents, self.config.observe_raster)
+        return build_observation(self.world, self._learner.slot, self.config)
 
     def render(self):
         """"rgb_array": the frame [H, W, 3] uint8; "human": draws it in the window (also done by

@@ -62,7 +62,7 @@ class raw_env(ParallelEnv):  # noqa: N801  (PettingZoo's module convention)
         self._window = human_window(self.render_mode, "jam/intersection-v1")
         self.possible_agents = [f"vehicle_{i}" for i in range(cfg.num_agents)]
         self.agents: list[str] = []
-        obs_space = observation_space(cfg.world, cfg.max_agents, cfg.observe_raster)
+        obs_space = observation_space(cfg)
         act_space = action_space(cfg)
         # cached: observation_space(agent) returns the same object every call
         self._obs_spaces = {a: obs_space for a in self.possible_agents}
@@ -125,8 +125,7 @@ class raw_env(ParallelEnv):  # noqa: N801  (PettingZoo's module convention)
         return obs, rewards, terms, truncs, infos
 
     def _observe(self, agent: str) -> dict[str, np.ndarray]:
-        return build_observation(self.world, self._learners[agent].slot, self.config.max_agents,
-                                 self.config.observe_raster)
+        return build_observation(self.world, self._learners[agent].slot, self.config)
 
     def render(self):
         """"rgb_array": the frame [H, W, 3] uint8; "human": draws it in the window (also done by

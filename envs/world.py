@@ -899,6 +899,16 @@ class World:
         self.ext_steer[slot] = steer
         self._force_control = True
 
+    def release(self, slot: int) -> None:
+        """Hand an external vehicle to the scripted driver model (the traffic's own decisions,
+        gap acceptance and control from now on): the rule-based ego of the RL baselines."""
+        if not (0 <= slot < self.V) or not self.active[slot] or not self.external[slot]:
+            raise ValueError(f"slot {slot} is not an active external vehicle")
+        self.external[slot] = False
+        self.ext_auto_steer[slot] = False
+        self._n_external -= 1
+        self.ext_accel[slot] = self.ext_steer[slot] = 0.0
+
     def remove(self, slot: int) -> None:
         """Take an agent out of the world (its slot becomes free)."""
         if not (0 <= slot < self.A) or not self.active[slot]:
@@ -1216,8 +1226,10 @@ class World:
             self._raster_phase = None
         return self._raster
 
-    def raster(self, slot: int, out: np.ndarray | None = None) -> np.ndarray:
-        """BEV raster [C, H, W] uint8 of ``slot``'s interaction space at the latest sample."""
+    def raster(self, slot: int, out: np.ndarray | None = None, as_stored: bool = False) -> np.ndarray:
+        """BEV raster [C, H, W] uint8 of ``slot``'s interaction space at the latest sample.
+        ``as_stored``: draw from headings and sizes rounded to float32, as the datasets' tracks hold
+        them, so that the raster equals a dataset's bit for bit (:func:`envs.observations.vehicle_inputs`)."""
         origin, heading = self.target_pose(slot)
         r = self.rasterizer
         phase = self.signals.phase(max(self.hist_time[self.hist_ptr] - 1e-9, 0.0))
@@ -1230,9 +1242,13 @@ class World:
             out = np.empty(shape, np.uint8)
         elif out.shape != shape or out.dtype != np.uint8 or not out.flags.c_contiguous:
             raise ValueError(f"out must be a C-contiguous uint8 array of shape {shape}")
+        hh, length, width = h["heading"], self.length, self.width
+        if as_stored:
+            f32, f64 = np.float32, np.float64
+            heading = float(f32(heading))
+            hh, length, width = (x.astype(f32).astype(f64) for x in (hh, length, width))
         # the world's own arrays are of the right kinds: skip the rasterizer's argument checks
-        return r.render_trusted(origin, heading, h["xy"], h["heading"], h["valid"], self.length, self.width, self.cls,
-                                slot, out)
+        return r.render_trusted(origin, heading, h["xy"], hh, h["valid"], length, width, self.cls, slot, out)
 
     def footprint(self, slot: int) -> np.ndarray:
         """World corners [4, 2] of an agent's box (front-left, front-right, rear-right, rear-left)."""

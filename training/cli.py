@@ -207,6 +207,72 @@ def _evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _rl_config(args: argparse.Namespace):
+    from agents.rl import RLConfig
+
+    base: dict = {}
+    if args.config:
+        try:
+            with open(args.config) as f:
+                base = json.load(f)
+        except (OSError, json.JSONDecodeError) as e:
+            raise ValueError(f"--config {args.config}: {e}") from e
+        if not isinstance(base, dict):
+            raise ValueError(f"--config {args.config}: must hold a JSON object of RLConfig fields")
+    from .config import deep_merge
+
+    over = _parse_sets(args.set)
+    for flag, key in (("predictor", "predictor"), ("frames", "frames"), ("task", "task"), ("seed", "seed"),
+                      ("collectors", "collectors"), ("backend", "backend"), ("device", "device")):
+        v = getattr(args, flag, None)
+        if v is not None:
+            over[key] = v
+    return RLConfig.from_dict(deep_merge(base, over))
+
+
+def _rl_train(args: argparse.Namespace) -> int:
+    from agents.rl import train
+
+    cfg = _rl_config(args)
+    last = train(cfg, args.out, resume=args.resume, progress=not args.quiet)
+    print(json.dumps(last))
+    return 0
+
+
+def _rl_evaluate(args: argparse.Namespace) -> int:
+    from agents.rl import evaluate
+
+    rep = evaluate(args.policy, args.episodes, task=args.task, video_dir=args.video, videos=args.videos,
+                   progress=not args.quiet)
+    short = {k: v for k, v in rep.items() if k != "per_episode"}
+    for k in ("success", "collision", "collision_vehicle", "collision_pedestrian", "offroad"):
+        lo, hi = rep[f"{k}_ci95"]
+        print(f"{k:22s} {rep[k]:.3f}  95% CI [{lo:.3f}, {hi:.3f}]")
+    print(f"{'time_to_goal_s':22s} {rep['time_to_goal_s']}")
+    if args.out:
+        from pathlib import Path
+
+        from .datagen import _atomic_write_bytes
+
+        _atomic_write_bytes(Path(args.out), json.dumps(rep, indent=2).encode())
+        print(f"wrote {args.out}")
+    else:
+        print(json.dumps(short))
+    return 0
+
+
+def _rl_experiment(args: argparse.Namespace) -> int:
+    from agents.experiment import run_experiment
+
+    seeds = tuple(int(x) for x in args.seeds.split(","))
+    rep = run_experiment(args.runs, predictor=args.predictor, frames=args.frames, seeds=seeds, episodes=args.episodes,
+                         task=args.task, overrides=_parse_sets(args.set), results=args.out, progress=not args.quiet)
+    for arm, a in rep["arms"].items():
+        print(f"{arm:12s} success {a['success']:.2f}  collision {a['collision']:.2f}  ({a['episodes']} episodes)")
+    print(f"wrote {args.out}/rl.md, rl.json and rl_curves.png")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     from envs.config import TRAFFIC_PRESETS
 
@@ -245,7 +311,8 @@ def build_parser() -> argparse.ArgumentParser:
     st.set_defaults(func=_dataset_stats)
     t = sub.add_parser("train", help="train a predictor (MTP, Multipath, CoverNet, ...) on a generated dataset")
     t.add_argument("--data", required=True, help="dataset folder (from `jam generate`)")
-    t.add_argument("--model", required=True, help="mtp, multipath or covernet")
+    t.add_argument("--model", required=True, help="mha-jam (and its variants mha-a, mha-m, mha-sam, mha-jah, "
+                   "mha-jam-offroad), mtp, multipath or covernet")
     t.add_argument("--config", default="default", help="training preset (default, tiny, paper) or a JSON file")
     t.add_argument("--set", action="append", metavar="KEY=VALUE",
                    help="override a TrainConfig field (JSON value; dotted keys nest: model.modes=8; a nested "
@@ -295,6 +362,42 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--device", default="cpu")
     v.add_argument("--quiet", action="store_true")
     v.set_defaults(func=_visualize)
+    r = sub.add_parser("rl", help="the PPO ego policy with or without the predictor feature")
+    rsub = r.add_subparsers(dest="rl_command", required=True)
+    rt = rsub.add_parser("train", help="train a PPO ego policy (TorchRL Collector, GAE, ClipPPOLoss)")
+    rt.add_argument("--predictor", help="predictor run folder (or cv) served as the forecast feature, or none")
+    rt.add_argument("--frames", type=int, help="environment frames to train for")
+    rt.add_argument("--task", help="unprotected-left (default), permitted-left or default")
+    rt.add_argument("--out", required=True, help="run folder, e.g. runs/rl-NAME")
+    rt.add_argument("--seed", type=int)
+    rt.add_argument("--collectors", type=int, help="collector processes (TorchRL multi-process collection)")
+    rt.add_argument("--backend", help="auto, direct, process or ray")
+    rt.add_argument("--device", help="where the policy trains (cpu, cuda)")
+    rt.add_argument("--config", help="a JSON file of RLConfig fields")
+    rt.add_argument("--set", action="append", metavar="KEY=VALUE", help="override an RLConfig field (JSON value)")
+    rt.add_argument("--resume", action="store_true", help="continue OUT/last.pt exactly where it stopped")
+    rt.add_argument("--quiet", action="store_true")
+    rt.set_defaults(func=_rl_train)
+    re_ = rsub.add_parser("evaluate", help="success and collision rates over fixed evaluation seeds")
+    re_.add_argument("--policy", required=True, help="an RL run folder, or rule-based (the scripted driver model)")
+    re_.add_argument("--episodes", type=int, default=100)
+    re_.add_argument("--task", help="the task (rule-based: which; a run: checked against its own)")
+    re_.add_argument("--video", help="folder for MP4s of the first episodes, forecasts drawn in")
+    re_.add_argument("--videos", type=int, default=2, help="how many episodes to record")
+    re_.add_argument("--out", help="write the report as JSON here")
+    re_.add_argument("--quiet", action="store_true")
+    re_.set_defaults(func=_rl_evaluate)
+    rx = rsub.add_parser("experiment", help="rule-based vs PPO vs PPO + feature at equal frames, over seeds")
+    rx.add_argument("--predictor", required=True, help="the feature's predictor run folder")
+    rx.add_argument("--frames", type=int, default=100_000)
+    rx.add_argument("--seeds", default="0,1,2")
+    rx.add_argument("--episodes", type=int, default=100)
+    rx.add_argument("--task", default="unprotected-left")
+    rx.add_argument("--runs", default="runs/rl", help="where the runs go (resumed when there)")
+    rx.add_argument("--out", default="results", help="where rl.md, rl.json and rl_curves.png go")
+    rx.add_argument("--set", action="append", metavar="KEY=VALUE", help="an RLConfig field for every PPO run")
+    rx.add_argument("--quiet", action="store_true")
+    rx.set_defaults(func=_rl_experiment)
     return p
 
 

@@ -33,6 +33,7 @@ import numpy as np
 
 from envs.config import PEDESTRIAN, ConfigBase, LayoutConfig, TrafficConfig, WorldConfig, _fail
 from envs.geometry import world_to_target
+from envs.instances import target_inputs
 from envs.layout import sample_layout
 from envs.world import World
 
@@ -240,25 +241,14 @@ def extract_instances(tracks: dict[str, np.ndarray], cfg: DatasetConfig) -> tupl
         valid_h &= (ids[k] >= 0)[None, :]
         for a, ci in zip(targets, cand_index, strict=True):
             o, h = pos[k, a], float(tracks["heading"][k, a])
-            xy = world_to_target(pos[k - H : k + F + 1], o, h)  # [H+1+F, A, 2]
-            cur = xy[H]
-            inside = (ids[k] >= 0) & (np.abs(cur[:, 0]) <= rc.side_m) & (cur[:, 1] <= rc.ahead_m) & (
-                cur[:, 1] >= -rc.behind_m)
-            inside[a] = False
-            nb = np.flatnonzero(inside)
-            nb = nb[np.argsort(np.hypot(cur[nb, 0], cur[nb, 1]), kind="stable")][:Nmax]
-            st = np.concatenate((xy[: H + 1], tracks["state"][k - H : k + 1]), -1).astype(np.float32)  # [H+1, A, 5]
-            nb_hist = np.zeros((Nmax, H + 1, 5), np.float32)
-            nb_mask = np.zeros((Nmax, H + 1), bool)
-            nb_cls = np.full(Nmax, -1, np.int8)
-            m = valid_h[:, nb].T
-            nb_hist[: len(nb)] = np.where(m[..., None], st[:, nb].transpose(1, 0, 2), 0.0)
-            nb_mask[: len(nb)] = m
-            nb_cls[: len(nb)] = tracks["cls"][k, nb]
-            fut = xy[H + 1 :, a].astype(np.float32)
+            # the same builder serves the envs' predictor inputs (envs.instances), so both agree
+            t_in = target_inputs(pos[k - H : k + 1], tracks["state"][k - H : k + 1], valid_h, tracks["cls"][k], int(a),
+                                 o, h, (rc.ahead_m, rc.behind_m, rc.side_m), Nmax)
+            fut = world_to_target(pos[k + 1 : k + F + 1, a], o, h).astype(np.float32)
+            nb_hist, nb_mask, nb_cls = t_in["nb_hist"], t_in["nb_mask"], t_in["nb_cls"]
             rows["k"].append(k)
             rows["slot"].append(a)
-            rows["hist"].append(st[:, a])
+            rows["hist"].append(t_in["hist"])
             rows["future"].append(fut)
             rows["nb_hist"].append(nb_hist)
             rows["nb_mask"].append(nb_mask)

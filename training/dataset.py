@@ -18,7 +18,7 @@ from envs.raster import Rasterizer
 
 from .datagen import SPLITS, ManifestError, _sha256, load_manifest
 
-__all__ = ["PredictionDataset", "collate", "FLIP_REMOVED"]
+__all__ = ["PredictionDataset", "collate", "grid_cells", "render_from_tracks", "FLIP_REMOVED"]
 
 #: the error for the removed flip augmentation (also for a training config that still sets it)
 FLIP_REMOVED = ("augment_flip was removed: mirroring a keep-right world gives keep-left traffic, a sample this "
@@ -157,13 +157,9 @@ class PredictionDataset(torch.utils.data.Dataset):
         return r
 
     def cells(self, xy: np.ndarray) -> np.ndarray:
-        """Grid cell (row, col) of target-frame points [..., 2] on the (M, N) grid over the
-        interaction space (row 0 farthest ahead, like the raster)."""
-        rc = self.raster_config
-        M, N = self.grid
-        row = np.floor((rc.ahead_m - xy[..., 1]) / ((rc.ahead_m + rc.behind_m) / M))
-        col = np.floor((xy[..., 0] + rc.side_m) / (2 * rc.side_m / N))
-        return np.stack((np.clip(row, 0, M - 1), np.clip(col, 0, N - 1)), -1).astype(np.int64)
+        """Grid cell (row, col) of target-frame points [..., 2] on the dataset's ``grid``
+        (:func:`grid_cells`)."""
+        return grid_cells(xy, self.raster_config, self.grid)
 
     def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
         if not 0 <= i < len(self):
@@ -235,19 +231,37 @@ class PredictionDataset(torch.utils.data.Dataset):
         stored geometry (the layout) and tracks (agents with faded history, signals)."""
         ep = int(self.episode_index[i])
         r = self._rasterizer(ep)
-        k = int(self.sample_index[i])
-        T, tr = self.T, self.tracks
-        sl = slice(k - T + 1, k + 1)
-        ids = tr["id"][sl]
-        valid = (ids == ids[-1][None, :]) & (ids[-1] >= 0)[None, :]
-        narm = len(self.layouts[ep].arm_angles_deg)
-        r.set_signals_trusted(tr["vsig"][k, :narm], tr["psig"][k, :narm])  # checked in _load
         origin = self.inst["origin"][i]
         heading = float(self.inst["heading"][i])
-        ras = np.empty((9, r.height, r.width), np.uint8) if out is None else out
-        r.render_trusted(origin, heading, tr["pos"][sl], tr["heading"][sl], valid, tr["length"][k], tr["width"][k],
-                         tr["cls"][k], int(self.inst["slot"][i]), ras)
+        ras = render_from_tracks(r, self.tracks, int(self.sample_index[i]), self.T, int(self.inst["slot"][i]), origin,
+                                 heading, len(self.layouts[ep].arm_angles_deg), out)
         return ras, r.drivable_distance(origin, heading, out=distance_out)
+
+
+def render_from_tracks(r: Rasterizer, tracks: dict[str, np.ndarray], k: int, T: int, slot: int, origin: np.ndarray,
+                       heading: float, num_arms: int, out: np.ndarray | None = None) -> np.ndarray:
+    """The raster [9, H, W] of target ``slot`` at sample ``k`` of stored ``tracks`` (the T samples
+    up to ``k`` drawn as its history), as the datasets rebuild it; signal states were checked on
+    loading (:meth:`PredictionDataset._load`)."""
+    sl = slice(k - T + 1, k + 1)
+    ids = tracks["id"][sl]
+    valid = (ids == ids[-1][None, :]) & (ids[-1] >= 0)[None, :]
+    r.set_signals_trusted(tracks["vsig"][k, :num_arms], tracks["psig"][k, :num_arms])
+    ras = np.empty((9, r.height, r.width), np.uint8) if out is None else out
+    f64 = np.float64  # the rasterizer's dtypes (no copy where they are already)
+    return r.render_trusted(origin, heading, tracks["pos"][sl], np.asarray(tracks["heading"][sl], f64), valid,
+                            np.asarray(tracks["length"][k], f64), np.asarray(tracks["width"][k], f64),
+                            tracks["cls"][k], slot, ras)
+
+
+def grid_cells(xy: np.ndarray, rc: RasterConfig, grid: tuple[int, int]) -> np.ndarray:
+    """Grid cell (row, col) int64 of target-frame points [..., 2] on the (M, N) ``grid`` over the
+    interaction space of raster config ``rc`` (row 0 farthest ahead, like the raster; points
+    outside fall into the border cells)."""
+    M, N = grid
+    row = np.floor((rc.ahead_m - xy[..., 1]) / ((rc.ahead_m + rc.behind_m) / M))
+    col = np.floor((xy[..., 0] + rc.side_m) / (2 * rc.side_m / N))
+    return np.stack((np.clip(row, 0, M - 1), np.clip(col, 0, N - 1)), -1).astype(np.int64)
 
 
 def _batch_buffer(fields: dict[str, tuple[tuple[int, ...], torch.dtype]], shared: bool) -> dict[str, torch.Tensor]:

@@ -70,3 +70,60 @@ def line_panels(panels: Sequence[tuple[str, str]], series: dict[str, dict[str, f
         cv2.line(img, (u, v - 4), (u + 25, v - 4), colour, 3)
         cv2.putText(img, s, (u + 32, v), font, 0.45, black, 1, cv2.LINE_AA)
     return img
+
+
+def curve_panels(panels: Sequence[str], curves: dict[str, list[tuple[Sequence[float], Sequence[Sequence[float]]]]],
+                 hlines: dict[str, Sequence[float]] | None = None, xlabel: str = "x",
+                 panel_size: tuple[int, int] = (460, 320)) -> np.ndarray:
+    """RGB uint8 image of side-by-side panels of curves over a float x axis. ``curves``: name ->
+    list of (xs, [ys per panel]) (several curves per name share its colour, e.g. training seeds);
+    ``hlines``: name -> one level per panel (dashed reference lines)."""
+    import cv2
+
+    hlines = hlines or {}
+    names = list(curves) + [n for n in hlines if n not in curves]
+    W, H = panel_size
+    legend_h = 24 * ((len(names) + 2) // 3) + 10
+    img = np.full((H + legend_h, W * len(panels), 3), 255, np.uint8)
+    font, black, grey = cv2.FONT_HERSHEY_SIMPLEX, (0, 0, 0), (200, 200, 200)
+    left, right, top, bottom = 55, 15, 30, 40
+    all_x = [x for c in curves.values() for xs, _ in c for x in xs] or [0.0, 1.0]
+    xlo, xhi = min(all_x), max(all_x) if max(all_x) > min(all_x) else min(all_x) + 1
+    colour = {n: PALETTE[i % len(PALETTE)] for i, n in enumerate(names)}
+    for p, title in enumerate(panels):
+        x0 = p * W
+        vals = [y for c in curves.values() for _, ys in c for y in ys[p] if math.isfinite(y)]
+        vals += [h[p] for h in hlines.values()]
+        ticks = _nice_ticks(min([0.0, *vals]), max(vals) * 1.05 if vals and max(vals) > 0 else 1.0)
+        ylo, yhi = ticks[0], ticks[-1]
+
+        def px(x, y, x0=x0, ylo=ylo, yhi=yhi):
+            u = x0 + left + (x - xlo) / (xhi - xlo) * (W - left - right)
+            v = top + (1 - (y - ylo) / (yhi - ylo)) * (H - top - bottom)
+            return int(round(u)), int(round(v))
+
+        cv2.putText(img, title, (x0 + left, 20), font, 0.5, black, 1, cv2.LINE_AA)
+        for t in ticks:
+            a, b = px(xlo, t), px(xhi, t)
+            cv2.line(img, a, b, grey, 1)
+            cv2.putText(img, f"{t:g}", (x0 + 5, a[1] + 4), font, 0.38, black, 1, cv2.LINE_AA)
+        for t in _nice_ticks(xlo, xhi, 4):
+            if xlo <= t <= xhi:
+                u, v = px(t, ylo)
+                cv2.putText(img, f"{t:g}", (u - 12, v + 16), font, 0.38, black, 1, cv2.LINE_AA)
+        cv2.putText(img, xlabel, (x0 + W // 2 - 20, H - 8), font, 0.45, black, 1, cv2.LINE_AA)
+        for n, c in curves.items():
+            for xs, ys in c:
+                pts = np.array([px(x, y) for x, y in zip(xs, ys[p], strict=True) if math.isfinite(y)], np.int32)
+                if len(pts) > 1:
+                    cv2.polylines(img, [pts], False, colour[n], 2, cv2.LINE_AA)
+        for n, h in hlines.items():
+            a, b = px(xlo, h[p]), px(xhi, h[p])
+            for u in range(a[0], b[0], 12):
+                cv2.line(img, (u, a[1]), (min(u + 6, b[0]), a[1]), colour[n], 2)
+    for i, n in enumerate(names):
+        u = 20 + (i % 3) * (img.shape[1] // 3)
+        v = H + 18 + 24 * (i // 3)
+        cv2.line(img, (u, v - 4), (u + 25, v - 4), colour[n], 3)
+        cv2.putText(img, n, (u + 32, v), font, 0.45, black, 1, cv2.LINE_AA)
+    return img

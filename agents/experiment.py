@@ -1,0 +1,119 @@
+"""The RL experiment: does the predictor feature lower collisions at equal environment frames?
+
+Three arms at the same evaluation seeds: the rule-based ego (the scripted driver model in the ego
+seat), PPO without the feature and PPO with it, each PPO arm over several training seeds at the
+same frame budget. :func:`run_experiment` trains what is missing (a half-done run resumes, a
+finished one is kept), evaluates every run, and writes ``rl.md``, ``rl.json`` and
+``rl_curves.png`` (learning curves: success and collision rate against frames).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .rl import RULE_BASED, RLConfig, evaluate, load_rl_checkpoint, summarize, train
+
+__all__ = ["run_experiment"]
+
+ARMS = ("rule-based", "ppo", "ppo+feature")
+
+
+def _train_run(cfg: RLConfig, run: Path, progress: bool) -> None:
+    if (run / "last.pt").exists():
+        ck = load_rl_checkpoint(run)
+        if int(ck["frames"]) >= cfg.iterations * cfg.frames_per_batch:
+            return
+        train(cfg, run, resume=True, progress=progress)
+    else:
+        train(cfg, run, progress=progress)
+
+
+def _curve(run: Path, window: int = 5) -> dict[str, list[float]]:
+    rows = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines() if x.strip()]
+    frames = [r["frames"] for r in rows]
+    out = {"frames": frames}
+    for k in ("arrived", "collided"):
+        v = np.array([r.get(k, np.nan) for r in rows], float)
+        sm = [float(np.nanmean(v[max(0, i - window + 1): i + 1])) if np.isfinite(v[max(0, i - window + 1): i + 1]).any()
+              else float("nan") for i in range(len(v))]
+        out[k] = sm
+    return out
+
+
+def run_experiment(out: str | Path, *, predictor: str, frames: int, seeds: tuple[int, ...] = (0, 1, 2),
+                   episodes: int = 100, task: str = "unprotected-left", overrides: dict | None = None,
+                   results: str | Path | None = None, progress: bool = True) -> dict[str, Any]:
+    """Train and evaluate the arms; ``out`` holds the runs, ``results`` (default ``out``) the report."""
+    out = Path(out)
+    results = Path(results) if results is not None else out
+    base = RLConfig.from_dict({**(overrides or {}), "task": task, "frames": frames})
+    arms: dict[str, Any] = {}
+    rows_by_arm: dict[str, list] = {}
+    rb = evaluate(RULE_BASED, episodes, task=task, env_overrides=base.env, progress=progress)
+    arms["rule-based"] = {k: v for k, v in rb.items() if k != "per_episode"}
+    rows_by_arm["rule-based"] = rb["per_episode"]
+    curves: dict[str, list] = {}
+    for arm, pred in (("ppo", "none"), ("ppo+feature", predictor)):
+        per_seed, rows, cs = [], [], []
+        for seed in seeds:
+            cfg = base.replace(predictor=pred, seed=seed)
+            run = out / f"{arm.replace('+', '-')}-s{seed}"
+            _train_run(cfg, run, progress)
+            ev = evaluate(run, episodes, progress=progress)
+            per_seed.append({k: v for k, v in ev.items() if k != "per_episode"})
+            rows += ev["per_episode"]
+            cs.append(_curve(run))
+        pooled = summarize(rows, policy=arm, task=task)
+        arms[arm] = {**{k: v for k, v in pooled.items() if k != "per_episode"}, "per_seed": per_seed}
+        rows_by_arm[arm] = rows
+        curves[arm] = cs
+    report = {"task": task, "frames": frames, "seeds": list(seeds), "episodes_per_policy": episodes,
+              "predictor": predictor, "config": base.to_dict(), "arms": arms, "curves": curves}
+    results.mkdir(parents=True, exist_ok=True)
+    _write(report, results)
+    return report
+
+
+def _fmt(a: dict, k: str) -> str:
+    lo, hi = a[f"{k}_ci95"]
+    return f"{a[k]:.2f} [{lo:.2f}, {hi:.2f}]"
+
+
+def _write(rep: dict, results: Path) -> None:
+    from training.media import write_png
+    from training.plots import curve_panels
+
+    tmp = results / ".rl.json.tmp"
+    tmp.write_text(json.dumps(rep, indent=2))
+    tmp.replace(results / "rl.json")
+    lines = [f"# RL: does the predictor feature help? ({rep['task']})", "",
+             f"PPO ego policies trained for {rep['frames']:,} env frames each, {len(rep['seeds'])} training seeds per "
+             f"arm; every policy evaluated on the same {rep['episodes_per_policy']} evaluation seeds (PPO arms: "
+             f"episodes pooled over training seeds). Predictor of the feature: `{rep['predictor']}`. Rates with 95% "
+             "Wilson intervals.", "",
+             "| arm | episodes | success | collision | with vehicles | with pedestrians | off-road | timeout | "
+             "time to goal s (median) |", "|---|---:|---|---|---|---|---|---:|---:|"]
+    for name, a in rep["arms"].items():
+        ttg = f"{a['time_to_goal_s']:.1f}" if a["time_to_goal_s"] is not None else "-"
+        lines.append(f"| {name} | {a['episodes']} | {_fmt(a, 'success')} | {_fmt(a, 'collision')} | "
+                     f"{_fmt(a, 'collision_vehicle')} | {_fmt(a, 'collision_pedestrian')} | {_fmt(a, 'offroad')} | "
+                     f"{a['timeout']:.2f} | {ttg} |")
+    lines += ["", "Per training seed (success / collision):", ""]
+    for name in ("ppo", "ppo+feature"):
+        ps = rep["arms"][name]["per_seed"]
+        lines.append(f"- {name}: " + ", ".join(f"seed {s}: {p['success']:.2f} / {p['collision']:.2f}"
+                                              for s, p in zip(rep["seeds"], ps, strict=True)))
+    lines += ["", "![learning curves](rl_curves.png)", ""]
+    tmp = results / ".rl.md.tmp"
+    tmp.write_text("\n".join(lines))
+    tmp.replace(results / "rl.md")
+    curves = {arm: [(c["frames"], [c["arrived"], c["collided"]]) for c in rep["curves"].get(arm, [])]
+              for arm in ("ppo", "ppo+feature")}
+    rb = rep["arms"]["rule-based"]
+    img = curve_panels(["success rate of training episodes", "collision rate of training episodes"], curves,
+                       hlines={"rule-based (evaluation)": [rb["success"], rb["collision"]]}, xlabel="env frames")
+    write_png(results / "rl_curves.png", img)

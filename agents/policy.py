@@ -97,19 +97,28 @@ class _Head(nn.Module):
 
 
 def make_actor_critic(n_actions: int, history_len: int, forecast_shape: tuple[int, int] | None = None,
-                      with_raster: bool = True, width: int = 64) -> tuple[ProbabilisticActor, ValueOperator]:
+                      with_raster: bool = True, width: int = 64, obs_prefix: tuple[str, ...] = (),
+                      out_prefix: tuple[str, ...] = ()) -> tuple[ProbabilisticActor, ValueOperator]:
     """The categorical actor over ``n_actions`` discrete actions and the value operator, each with
     its own encoder (no shared trunk: PPO's value loss then cannot disturb the policy's features).
-    ``forecast_shape`` = (m, F) when the observation has the predictor feature."""
+    ``forecast_shape`` = (m, F) when the observation has the predictor feature. ``obs_prefix`` /
+    ``out_prefix``: where the observation entries are read and ``logits``, ``action``,
+    ``action_log_prob`` and ``state_value`` written (a PettingZoo group: ``("vehicle",
+    "observation")`` and ``("vehicle",)``; the parameters are shared by every agent of the group)."""
     keys = list(OBS_KEYS if with_raster else OBS_KEYS[1:]) + (list(FORECAST_KEYS) if forecast_shape else [])
+    keys = [(*obs_prefix, *((k,) if isinstance(k, str) else k)) if obs_prefix else k for k in keys]
+
+    def out(k: str):
+        return (*out_prefix, k) if out_prefix else k
 
     def enc():
         return ObservationEncoder(history_len, forecast_shape, width=width, with_raster=with_raster)
 
-    actor_net = TensorDictModule(_Head(enc(), n_actions), in_keys=keys, out_keys=["logits"])
-    actor = ProbabilisticActor(actor_net, in_keys=["logits"], out_keys=["action"],
-                               distribution_class=torch.distributions.Categorical, return_log_prob=True)
-    value = ValueOperator(_Head(enc(), 1), in_keys=keys)
+    actor_net = TensorDictModule(_Head(enc(), n_actions), in_keys=keys, out_keys=[out("logits")])
+    actor = ProbabilisticActor(actor_net, in_keys={"logits": out("logits")}, out_keys=[out("action")],
+                               distribution_class=torch.distributions.Categorical, return_log_prob=True,
+                               log_prob_key=out("action_log_prob"))
+    value = ValueOperator(_Head(enc(), 1), in_keys=keys, out_keys=[out("state_value")])
     # the last layers start small: a near-uniform policy and values near zero
     for head in (actor_net.module, value.module):
         nn.init.orthogonal_(head.mlp[-1].weight, 0.01)

@@ -312,12 +312,13 @@ def _iteration_seed(seed: int, it: int) -> int:
     return (seed * 1_000_003 + it * 7919) % (2**31 - 1)
 
 
-def _make_collector(cfg: RLConfig, raster, actor):
+def _make_collector(cfg: RLConfig, raster, actor, total_frames: int):
     from torchrl.collectors import Collector
 
     factory = _EnvFactory(cfg, raster)
     # the env's transforms are all the policy needs (no InitTracker: the policy is not recurrent)
-    kw: dict[str, Any] = {"frames_per_batch": cfg.frames_per_batch, "total_frames": -1, "reset_at_each_iter": True,
+    kw: dict[str, Any] = {"frames_per_batch": cfg.frames_per_batch, "total_frames": total_frames,
+                          "reset_at_each_iter": True,
                           "auto_register_policy_transforms": False}
     backend = cfg.resolved_backend
     if backend == "direct":
@@ -329,10 +330,14 @@ def _make_collector(cfg: RLConfig, raster, actor):
             raise RLRunError("backend 'ray' needs ray: pip install -e '.[ray]'") from e
         from torchrl.collectors.distributed import RayCollector
 
+        # a cluster named by RAY_ADDRESS (multi-machine) is joined; else a local Ray starts here
+        addr = os.environ.get("RAY_ADDRESS")
+        init = {"address": addr} if addr else {"num_cpus": cfg.collectors, "include_dashboard": False}
         return RayCollector([factory] * cfg.collectors, actor, frames_per_batch=cfg.frames_per_batch,
-                            total_frames=-1, sync=True, num_collectors=cfg.collectors,
-                            collector_kwargs={"reset_at_each_iter": True, "auto_register_policy_transforms": False},
-                            ray_init_config={"num_cpus": max(cfg.collectors, 1), "include_dashboard": False})
+                            total_frames=total_frames,
+                            sync=True, num_collectors=cfg.collectors, reset_at_each_iter=True,
+                            collector_kwargs={"auto_register_policy_transforms": False}, ray_init_config=init,
+                            remote_configs={"num_cpus": 1})
     return Collector(factory, actor, num_collectors=cfg.collectors, sync=True, **kw)
 
 
@@ -406,7 +411,7 @@ def train(cfg: RLConfig, out: str | os.PathLike, *, resume: bool = False, progre
                           critic_coeff=cfg.critic_coef, loss_critic_type="smooth_l1", normalize_advantage=True)
     rb = ReplayBuffer(storage=LazyTensorStorage(cfg.frames_per_batch), sampler=SamplerWithoutReplacement(),
                       batch_size=cfg.minibatch_size)
-    collector = _make_collector(cfg, raster, actor)
+    collector = _make_collector(cfg, raster, actor, max(cfg.iterations - start_it, 1) * cfg.frames_per_batch)
     writer = SummaryWriter(str(out / "tb"))
     bar = tqdm(total=cfg.iterations * cfg.frames_per_batch, initial=frames, unit="frame", disable=not progress,
                desc=f"rl {out.name}")

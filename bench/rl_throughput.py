@@ -95,7 +95,8 @@ def main() -> None:
         print(f"{arm:8s} feature: median {med[arm]:7.1f} frames/s over {args.batches} batches of "
               f"{args.frames_per_batch} ({', '.join(f'{x:.0f}' for x in fps[arm])})")
     print(f"ratio with / without: {ratio:.2f} (target >= 0.5)")
-    print(json.dumps({"frames_per_second_without_feature": med["without"], "frames_per_second_with_feature": med["with"],
+    print(json.dumps({"frames_per_second_without_feature": med["without"],
+                      "frames_per_second_with_feature": med["with"],
                       "ratio": ratio, "predictor": name, "envs_per_collector": args.envs,
                       "neighbour_inputs": args.neighbours, "frames_per_batch": args.frames_per_batch,
                       "batches": args.batches, "torch_threads": torch.get_num_threads(), "bf16": args.bf16}))

@@ -259,3 +259,33 @@ def test_gymnasium_check_env_with_neighbour_inputs():
         j = ni["agent"][k]
         assert obs["agents_class"][j] != 3
         assert np.allclose(ni["pose"][k, :2], obs["agents"][j, -1, :2])
+
+
+def test_multi_process_collection_trains(tmp_path):
+    cfg = RLConfig(**{**TINY, "frames": 64, "envs_per_collector": 1, "collectors": 2})
+    assert cfg.resolved_backend == "process"
+    last = train(cfg, tmp_path / "mp", progress=False)
+    assert last["frames"] == 64 and load_rl_checkpoint(tmp_path / "mp")["iteration"] == 1
+
+
+def test_ray_collection_on_a_local_ray_instance(tmp_path, monkeypatch):
+    ray = pytest.importorskip("ray")
+    monkeypatch.delenv("RAY_ADDRESS", raising=False)
+    cfg = RLConfig(**{**TINY, "frames": 64, "envs_per_collector": 2, "collectors": 1, "backend": "ray"})
+    try:
+        last = train(cfg, tmp_path / "ray", progress=False)
+    finally:
+        ray.shutdown()
+    assert last["frames"] == 64 and load_rl_checkpoint(tmp_path / "ray")["iteration"] == 1
+
+
+def test_pettingzoo_env_trains_shared_parameter_ippo_through_torchrl(tmp_path):
+    from agents.marl import make_marl_env, train_ippo
+
+    env = make_marl_env(2)
+    assert env.group_map == {"vehicle": ["vehicle_0", "vehicle_1"]}
+    rows = train_ippo(frames=128, frames_per_batch=64, num_agents=2, minibatch_size=32, ppo_epochs=1, width=8,
+                      out=tmp_path, log=lambda *_: None)
+    assert [r["frames"] for r in rows] == [64, 128]
+    ck = torch.load(tmp_path / "ippo.pt", weights_only=True)
+    assert ck["num_agents"] == 2 and ck["actor"]

@@ -289,3 +289,21 @@ def test_pettingzoo_env_trains_shared_parameter_ippo_through_torchrl(tmp_path):
     assert [r["frames"] for r in rows] == [64, 128]
     ck = torch.load(tmp_path / "ippo.pt", weights_only=True)
     assert ck["num_agents"] == 2 and ck["actor"]
+
+
+def test_experiment_trains_the_arms_and_writes_the_report(tmp_path):
+    from agents.experiment import run_experiment
+
+    over = {k: v for k, v in TINY.items() if k != "frames"}
+    rep = run_experiment(tmp_path / "runs", predictor="cv", frames=64, seeds=(0,), episodes=2, overrides=over,
+                         results=tmp_path / "res", progress=False)
+    assert set(rep["arms"]) == {"rule-based", "ppo", "ppo+feature"}
+    assert all(rep["arms"][a]["episodes"] == 2 for a in rep["arms"])
+    for f in ("rl.md", "rl.json", "rl_curves.png"):
+        assert (tmp_path / "res" / f).stat().st_size > 0
+    assert "| ppo+feature |" in (tmp_path / "res" / "rl.md").read_text()
+    # a second call keeps the finished runs (no retraining) and rewrites the same report
+    mtime = (tmp_path / "runs" / "ppo-s0" / "last.pt").stat().st_mtime
+    run_experiment(tmp_path / "runs", predictor="cv", frames=64, seeds=(0,), episodes=2, overrides=over,
+                   results=tmp_path / "res", progress=False)
+    assert (tmp_path / "runs" / "ppo-s0" / "last.pt").stat().st_mtime == mtime

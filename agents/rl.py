@@ -279,31 +279,13 @@ def build_modules(cfg: RLConfig, env):
 
 # ------------------------------------------------------------------------------------------------
 # checkpoints
-def _atomic_save(obj: dict, path: Path) -> None:
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    try:
-        torch.save(obj, tmp)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-
-
 def load_rl_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
+    """An RL run's ``last.pt`` (``path``: the run folder or the file), checked to be one."""
+    from training.checkpoint import read_tagged
+
     p = Path(path)
-    if p.is_dir():
-        p = p / "last.pt"
-    if not p.is_file():
-        raise RLRunError(f"{p}: no such RL checkpoint (train one with `jam rl train`)")
-    try:
-        ck = torch.load(p, map_location="cpu", weights_only=True)
-    except Exception as e:  # truncated or foreign files raise many different errors
-        raise RLRunError(f"{p}: not a readable checkpoint ({type(e).__name__}: {e})") from e
-    if not isinstance(ck, dict) or ck.get("format") != RL_FORMAT:
-        raise RLRunError(f"{p}: not an intersection-jam RL checkpoint (a predictor run? pass it as --predictor)")
-    if ck.get("version") != RL_VERSION:
-        raise RLRunError(f"{p}: RL checkpoint version {ck.get('version')}, this code reads {RL_VERSION}")
-    return ck
+    return read_tagged(p / "last.pt" if p.is_dir() else p, RL_FORMAT, RL_VERSION, RLRunError,
+                       what="RL checkpoint", missing_hint=" (train one with `jam rl train`)")
 
 
 # ------------------------------------------------------------------------------------------------
@@ -365,6 +347,8 @@ def train(cfg: RLConfig, out: str | os.PathLike, *, resume: bool = False, progre
     from torchrl.objectives import ClipPPOLoss
     from torchrl.objectives.value import GAE
     from tqdm import tqdm
+
+    from training.checkpoint import save_checkpoint
 
     set_composite_lp_aggregate(False).set()
     out = Path(out)
@@ -453,7 +437,7 @@ def train(cfg: RLConfig, out: str | os.PathLike, *, resume: bool = False, progre
             for k, v in last.items():
                 if k not in ("iteration", "frames"):
                     writer.add_scalar(f"rl/{k}", v, frames)
-            _atomic_save({"format": RL_FORMAT, "version": RL_VERSION, "config": cfg.to_dict(), "raster": raster,
+            save_checkpoint({"format": RL_FORMAT, "version": RL_VERSION, "config": cfg.to_dict(), "raster": raster,
                           "actor": actor.state_dict(), "value": value.state_dict(), "optim": opt.state_dict(),
                           "iteration": it + 1, "frames": frames}, out / "last.pt")
             with open(out / "metrics.jsonl", "a") as f:

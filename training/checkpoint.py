@@ -143,20 +143,31 @@ def check_resumable(ck: dict[str, Any], mcfg, config: TrainConfig, path: Path) -
 
 # ------------------------------------------------------------------------------------------------
 # reading
+def read_tagged(path: str | os.PathLike, fmt: str, version: int, error: type[Exception] | None = None,
+                what: str = "predictor checkpoint", missing_hint: str = "") -> dict[str, Any]:
+    """Read a checkpoint file (``weights_only=True``) whose ``format`` must be ``fmt`` and
+    ``version`` ``version``; anything else raises ``error`` (default :class:`CheckpointError`)
+    naming the file (the predictor and the RL checkpoints share this)."""
+    error = error or CheckpointError
+    p = Path(path)
+    if not p.is_file():
+        raise error(f"{p}: no such checkpoint{missing_hint}")
+    try:
+        ck = torch.load(p, map_location="cpu", weights_only=True)
+    except Exception as e:  # truncated or foreign files raise many different errors
+        raise error(f"{p}: not a readable checkpoint ({type(e).__name__}: {e})") from e
+    if not isinstance(ck, dict) or ck.get("format") != fmt:
+        raise error(f"{p}: not an intersection-jam {what}")
+    if ck.get("version") != version:
+        raise error(f"{p}: checkpoint version {ck.get('version')}, this code reads {version}")
+    return ck
+
+
 def load_checkpoint(path: str | os.PathLike, model_name: str | None = None) -> dict[str, Any]:
     """Read a checkpoint (``weights_only=True``) and check that it is one of ours and, when
     ``model_name`` is given, of that model."""
     p = Path(path)
-    if not p.is_file():
-        raise CheckpointError(f"{p}: no such checkpoint")
-    try:
-        ck = torch.load(p, map_location="cpu", weights_only=True)
-    except Exception as e:  # truncated or foreign files raise many different errors
-        raise CheckpointError(f"{p}: not a readable checkpoint ({type(e).__name__}: {e})") from e
-    if not isinstance(ck, dict) or ck.get("format") != CHECKPOINT_FORMAT:
-        raise CheckpointError(f"{p}: not an intersection-jam predictor checkpoint")
-    if ck.get("version") != CHECKPOINT_VERSION:
-        raise CheckpointError(f"{p}: checkpoint version {ck.get('version')}, this code reads {CHECKPOINT_VERSION}")
+    ck = read_tagged(p, CHECKPOINT_FORMAT, CHECKPOINT_VERSION)
     if model_name is not None and ck["model_name"] != model_name:
         raise CheckpointError(f"{p}: a checkpoint of model {ck['model_name']!r}, not {model_name!r}")
     if ck["model_name"] not in MODELS:

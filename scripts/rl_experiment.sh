@@ -10,4 +10,4 @@ PREDICTOR=${PREDICTOR:-runs/nuscenes/mha-jam}
 FRAMES=${FRAMES:-100000}
 bash scripts/setup.sh
 .venv/bin/jam rl experiment --predictor "$PREDICTOR" --frames "$FRAMES" --seeds 0,1,2 --episodes 200 \
-  --runs runs/rl --out results --set device="\"$DEVICE\"" --set predictor_device="\"$DEVICE\""
+  --runs runs/rl --out results --set device="$DEVICE" --set predictor_device="$DEVICE"

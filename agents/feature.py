@@ -126,33 +126,24 @@ class PredictionFeature(Transform):
 
     def _call(self, td: TensorDictBase) -> TensorDictBase:
         inp = td.get(self.in_key)
-        if self._shape is None:
-            self._check_raster(tuple(inp.get("raster").shape[-2:]))
         valid = inp.get("valid").bool()  # [*B, K]
         bshape = valid.shape
+        row = {k: inp.get(k).shape[len(bshape):] for k in (*INPUTS, "pose")}  # one row's shapes
+        if self._shape is None:  # called before the specs were built
+            self._check_raster(tuple(row["raster"][-2:]))
+            F = self._steps({k: torch.zeros((1, *row[k]), dtype=inp.get(k).dtype) for k in INPUTS})
+            self._shape = (self.top_m, F, bshape[-1])
+        m, F = self.top_m, self._shape[1]
         flat = valid.reshape(-1)
+        n_all, dev = flat.numel(), valid.device
+        traj_all = torch.zeros((n_all, m, F, 2), dtype=torch.float32, device=dev)
+        probs_all = torch.zeros((n_all, m), dtype=torch.float32, device=dev)
         idx = flat.nonzero().squeeze(-1)
-        m = self.top_m
-        F = self._shape[1] if self._shape is not None else None
-        n_all = flat.numel()
-        dev = valid.device
         if idx.numel():
-            rows = {k: inp.get(k).reshape(n_all, *inp.get(k).shape[len(bshape):])[idx]
-                    for k in (*INPUTS, "pose")}
+            rows = {k: inp.get(k).reshape(n_all, *row[k])[idx] for k in row}
             traj, probs = self._forecast(rows)
-            traj = to_ego_frame(traj, rows["pose"].to(traj.device).float())
-            F = traj.shape[2]
-            traj_all = torch.zeros((n_all, m, F, 2), dtype=torch.float32, device=dev)
-            probs_all = torch.zeros((n_all, m), dtype=torch.float32, device=dev)
-            traj_all[idx.to(dev)] = traj.to(dev)
-            probs_all[idx.to(dev)] = probs.to(dev)
-        else:
-            if F is None:  # no spec built yet: the horizon from a blank row of these inputs
-                F = self._steps({k: torch.zeros((1, *inp.get(k).shape[len(bshape):]), dtype=inp.get(k).dtype)
-                                 for k in INPUTS})
-                self._shape = (m, F, bshape[-1])
-            traj_all = torch.zeros((n_all, m, F, 2), dtype=torch.float32, device=dev)
-            probs_all = torch.zeros((n_all, m), dtype=torch.float32, device=dev)
+            traj_all[idx] = to_ego_frame(traj, rows["pose"].to(traj.device).float()).to(dev)
+            probs_all[idx] = probs.to(dev)
         td.set((self.out_key, "traj"), traj_all.reshape(*bshape, m, F, 2))
         td.set((self.out_key, "probs"), probs_all.reshape(*bshape, m))
         td.set((self.out_key, "mask"), valid)

@@ -122,7 +122,8 @@ def build(make, **kw):
     try:
         return make(**kw)
     except ValueError as e:
-        assume(not str(e).startswith("IntersectionConfig.ego_start_distance_m"))
+        # (IntersectionConfig or, for the PettingZoo env, MultiIntersectionConfig)
+        assume(not str(e).split(":")[0].endswith("IntersectionConfig.ego_start_distance_m"))
         raise
 
 

@@ -307,3 +307,11 @@ def test_experiment_trains_the_arms_and_writes_the_report(tmp_path):
     run_experiment(tmp_path / "runs", predictor="cv", frames=64, seeds=(0,), episodes=2, overrides=over,
                    results=tmp_path / "res", progress=False)
     assert (tmp_path / "runs" / "ppo-s0" / "last.pt").stat().st_mtime == mtime
+
+
+def test_pettingzoo_env_with_neighbour_inputs_passes_parallel_api_test():
+    from pettingzoo.test import parallel_api_test
+
+    from envs.intersection_v1 import parallel_env
+
+    parallel_api_test(parallel_env(num_agents=2, neighbour_inputs=2, action_mode="discrete"), num_cycles=20)

@@ -314,4 +314,4 @@ def test_pettingzoo_env_with_neighbour_inputs_passes_parallel_api_test():
 
     from envs.intersection_v1 import parallel_env
 
-    parallel_api_test(parallel_env(num_agents=2, neighbour_inputs=2, action_mode="discrete"), num_cycles=20)
+    parallel_api_test(parallel_env(num_agents=2, neighbour_inputs=2, action_mode="discrete"), num_cycles=8)

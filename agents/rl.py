@@ -157,26 +157,20 @@ class RLConfig(ConfigBase):
         return "direct" if self.collectors == 1 else "process"
 
 
-def _merge(a: dict, b: dict) -> dict:
-    out = dict(a)
-    for k, v in b.items():
-        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
-    return out
-
-
 def task_env_config(cfg: RLConfig, raster: dict | None = None, driver: str = "policy"):
     """The :class:`~envs.intersection_env.IntersectionConfig` of ``cfg``'s task, with ``cfg.env``
     merged over it; with the feature, ``neighbour_inputs`` set and the world's raster drawn with
     ``raster`` (the predictor's training raster config)."""
     from envs.intersection_env import IntersectionConfig
+    from training.config import deep_merge
 
-    kw = _merge(TASKS[cfg.task], cfg.env)
+    kw = deep_merge(TASKS[cfg.task], cfg.env)
     if kw.get("action_mode", "continuous") != "discrete":
         raise ValueError("RLConfig.env: the PPO ego policy takes discrete actions (action_mode='discrete')")
     if cfg.feature:
         kw["neighbour_inputs"] = cfg.neighbour_inputs
         if raster is not None:
-            kw = _merge(kw, {"world": {"raster": dict(raster)}})
+            kw = deep_merge(kw, {"world": {"raster": dict(raster)}})
     kw["ego_driver"] = driver
     try:
         return IntersectionConfig.from_dict(kw)
@@ -209,11 +203,12 @@ class _EnvFactory:
 
 
 def make_env(cfg: RLConfig, raster: dict | None = None, *, driver: str = "policy", render: bool = False,
-             n_envs: int | None = None):
+             n_envs: int | None = None, predictor=None):
     """The TorchRL env of a run: ``envs_per_collector`` IntersectionEnvs in a SerialEnv (batch
     [n]), each reporting its outcome keys (``arrived``, ``collided``, ``collided_vehicle``,
     ``collided_pedestrian``, ``offroad``), with the feature transform when ``cfg.predictor`` is
-    set (``raster``: the predictor's raster config, see :func:`predictor_raster`)."""
+    set (``raster``: the predictor's raster config, see :func:`predictor_raster`; ``predictor``: a
+    loaded :class:`~predictor.interface.Predictor` to serve instead of loading ``cfg.predictor``)."""
     from torchrl.envs import GymWrapper, SerialEnv, TransformedEnv
     from torchrl.envs.transforms import Compose, RewardSum, StepCounter
 
@@ -233,7 +228,7 @@ def make_env(cfg: RLConfig, raster: dict | None = None, *, driver: str = "policy
     base = SerialEnv(n, one) if n > 1 else one()
     ts = [StepCounter(), RewardSum()]
     if cfg.feature:
-        ts.insert(0, PredictionFeature(cfg.predictor, top_m=cfg.top_m, device=cfg.predictor_device,
+        ts.insert(0, PredictionFeature(predictor or cfg.predictor, top_m=cfg.top_m, device=cfg.predictor_device,
                                        bf16=cfg.predictor_bf16))
     return TransformedEnv(base, Compose(*ts))
 

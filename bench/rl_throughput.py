@@ -24,8 +24,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from agents.feature import PredictionFeature  # noqa: E402
-from agents.rl import RLConfig, build_modules, outcome_reader, task_env_config  # noqa: E402
+from agents.rl import RLConfig, build_modules, make_env  # noqa: E402
 
 
 def main() -> None:
@@ -43,10 +42,7 @@ def main() -> None:
         torch.set_num_threads(args.threads)
 
     from torchrl.collectors import Collector
-    from torchrl.envs import GymWrapper, SerialEnv, TransformedEnv
-    from torchrl.envs.transforms import Compose, RewardSum, StepCounter
 
-    from envs.intersection_env import IntersectionEnv
     from predictor.interface import LearnedPredictor
     from predictor.registry import build_model
 
@@ -61,18 +57,9 @@ def main() -> None:
 
     def env_fn(feature: bool):
         cfg = RLConfig(task=args.task, predictor="cv" if feature else "none", neighbour_inputs=args.neighbours,
-                       envs_per_collector=args.envs, frames_per_batch=args.frames_per_batch)
-        ec = task_env_config(cfg, predictor.raster)
-
-        def one():
-            e = GymWrapper(IntersectionEnv(**ec.to_dict()), categorical_action_encoding=True)
-            e.set_info_dict_reader(outcome_reader())
-            return e
-
-        ts = [StepCounter(), RewardSum()]
-        if feature:
-            ts.insert(0, PredictionFeature(predictor, bf16=args.bf16))
-        return cfg, TransformedEnv(SerialEnv(args.envs, one), Compose(*ts))
+                       envs_per_collector=args.envs, frames_per_batch=args.frames_per_batch,
+                       minibatch_size=min(256, args.frames_per_batch), predictor_bf16=args.bf16)
+        return cfg, make_env(cfg, predictor.raster, predictor=predictor if feature else None)
 
     collectors, fps = {}, {"without": [], "with": []}
     for arm in fps:

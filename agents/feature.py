@@ -28,7 +28,7 @@ from torchrl.data import Bounded, Composite, Unbounded
 from torchrl.envs import Transform
 
 from envs.config import RasterConfig
-from predictor.interface import LearnedPredictor, Predictor, mode_scores
+from predictor.interface import LearnedPredictor, Predictor
 
 __all__ = ["PredictionFeature", "predictor_inputs", "to_ego_frame", "DEFAULT_GRID"]
 
@@ -104,7 +104,7 @@ class PredictionFeature(Transform):
         self._shape: tuple[int, int, int] | None = None  # (m, F, K) once known
         self.top_m = top_m
         if isinstance(self.predictor, LearnedPredictor):
-            self.predictor.model.eval().requires_grad_(False)
+            self.predictor = self.predictor.frozen()  # its own eval copy, BatchNorm folded
 
     # ----------------------------------------------------------------------------------------
     def _forecast(self, rows: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
@@ -113,28 +113,28 @@ class PredictionFeature(Transform):
         dev = self.predictor.device
         amp = torch.autocast(dev.type, dtype=torch.bfloat16) if self.bf16 else contextlib.nullcontext()
         with torch.no_grad(), amp:
-            out = self.predictor.predict(batch)
-        m = min(self.top_m, out["traj"].shape[1])
-        top = mode_scores(out).topk(m, dim=-1).indices  # [n, m], most probable first
-        traj = out["traj"].gather(1, top[..., None, None].expand(-1, -1, *out["traj"].shape[2:]))
-        probs = out["probs"].gather(1, top)
+            out = self.predictor.predict_top(batch, self.top_m)  # [n, m, F, 2], most probable first
+        traj, probs = out["traj"], out["probs"]
+        m = traj.shape[1]
         if m < self.top_m:  # fewer modes than asked: zero-probability padding
             pad = self.top_m - m
             traj = torch.cat((traj, traj.new_zeros(traj.shape[0], pad, *traj.shape[2:])), 1)
             probs = torch.cat((probs, probs.new_zeros(probs.shape[0], pad)), 1)
         return traj.float(), probs.float()
 
-    def _call(self, td: TensorDictBase) -> TensorDictBase:
+    def _call(self, td: TensorDictBase, envs: torch.Tensor | None = None) -> TensorDictBase:
+        """``envs``: a [*B] mask of the envs whose forecasts are needed (None: all)."""
         inp = td.get(self.in_key)
         valid = inp.get("valid").bool()  # [*B, K]
         bshape = valid.shape
+        need = valid if envs is None else valid & envs.reshape(*bshape[:-1], 1).to(valid.device)
         row = {k: inp.get(k).shape[len(bshape):] for k in (*INPUTS, "pose")}  # one row's shapes
         if self._shape is None:  # called before the specs were built
             self._check_raster(tuple(row["raster"][-2:]))
             F = self._steps({k: torch.zeros((1, *row[k]), dtype=inp.get(k).dtype) for k in INPUTS})
             self._shape = (self.top_m, F, bshape[-1])
         m, F = self.top_m, self._shape[1]
-        flat = valid.reshape(-1)
+        flat = need.reshape(-1)
         n_all, dev = flat.numel(), valid.device
         traj_all = torch.zeros((n_all, m, F, 2), dtype=torch.float32, device=dev)
         probs_all = torch.zeros((n_all, m), dtype=torch.float32, device=dev)
@@ -152,6 +152,13 @@ class PredictionFeature(Transform):
     forward = _call
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        # a partial reset keeps the other envs' entries from ``tensordict`` (TorchRL merges the reset
+        # data where "_reset" is set), so only the envs being reset are forecast (their "mask" still
+        # says which rows hold a vehicle)
+        reset = tensordict.get("_reset", None) if tensordict is not None else None
+        if reset is not None and reset.numel() and not bool(reset.all()):
+            bs = tensordict_reset.get(self.in_key).get("valid").shape[:-1]
+            return self._call(tensordict_reset, reset.reshape(*bs, -1).any(-1))
         return self._call(tensordict_reset)
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:

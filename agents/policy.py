@@ -12,9 +12,11 @@ from __future__ import annotations
 import torch
 from tensordict.nn import TensorDictModule
 from torch import nn
+from torchrl.data import Bounded
+from torchrl.envs import Transform
 from torchrl.modules import ProbabilisticActor, ValueOperator
 
-__all__ = ["ObservationEncoder", "make_actor_critic", "OBS_KEYS", "FORECAST_KEYS"]
+__all__ = ["ObservationEncoder", "PoolRaster", "make_actor_critic", "OBS_KEYS", "FORECAST_KEYS"]
 
 OBS_KEYS = ("raster", "ego", "agents", "agents_mask", "agents_class", "route", "goal")
 FORECAST_KEYS = (("forecast", "traj"), ("forecast", "probs"), ("forecast", "mask"))
@@ -47,10 +49,13 @@ class ObservationEncoder(nn.Module):
         self.with_raster = with_raster
         self.with_forecast = forecast_shape is not None
         if with_raster:
+            # the raster arrives max-pooled (RLConfig.raster_pool, PoolRaster: 25 x 25 cells of 2 m by
+            # default): the PPO update runs this CNN forward and backward on every minibatch for both
+            # heads, and on the full 100 x 100 raster that was ~90% of an iteration's CPU time (profiled;
+            # reading and converting the uint8 input alone is memory-bound there)
             self.cnn = nn.Sequential(
-                nn.Conv2d(raster_channels, 16, 5, stride=2, padding=2), nn.ReLU(),
+                nn.Conv2d(raster_channels, 16, 3, stride=1, padding=1), nn.ReLU(),
                 nn.Conv2d(16, 32, 3, stride=2, padding=1), nn.ReLU(),
-                nn.Conv2d(32, 32, 3, stride=2, padding=1), nn.ReLU(),
                 nn.Conv2d(32, width, 3, stride=2, padding=1), nn.ReLU(),
                 nn.AdaptiveAvgPool2d(1), nn.Flatten())
         self.ego = nn.Sequential(nn.Linear(T * 5 + 3 + 2, width), nn.ReLU(), nn.Linear(width, width), nn.ReLU())
@@ -84,6 +89,37 @@ class ObservationEncoder(nn.Module):
             f = torch.cat(((traj / POS_SCALE).flatten(-2), probs[..., None]), -1).flatten(-2)  # [*, K, m (2F + 1)]
             parts.append(_masked_max(self.fc(f), fmask.bool()))
         return torch.cat(parts, -1)
+
+
+class PoolRaster(Transform):
+    """Max-pools the observation's uint8 ``raster`` [*, C, H, W] by ``factor`` in each direction
+    (it stays uint8, so a collected batch is factor**2 times smaller). Max keeps the thin lines
+    (lane markings, crosswalk edges, small agents) that average pooling or striding would drop.
+    ``factor`` must divide H and W."""
+
+    def __init__(self, factor: int, key: str = "raster"):
+        if not isinstance(factor, int) or isinstance(factor, bool) or factor < 1:
+            raise ValueError(f"PoolRaster: factor must be an int >= 1, got {factor!r}")
+        super().__init__(in_keys=[key], out_keys=[key])
+        self.factor, self.key = factor, key
+
+    def _apply_transform(self, raster: torch.Tensor) -> torch.Tensor:
+        k = self.factor
+        *lead, C, H, W = raster.shape
+        return raster.reshape(*lead, C, H // k, k, W // k, k).amax((-3, -1))
+
+    def _reset(self, tensordict, tensordict_reset):
+        return self._call(tensordict_reset)
+
+    def transform_observation_spec(self, observation_spec):
+        spec = observation_spec[self.key]
+        *lead, C, H, W = spec.shape
+        if H % self.factor or W % self.factor:
+            raise ValueError(f"PoolRaster: factor {self.factor} does not divide the {H}x{W} raster "
+                             f"(RLConfig.raster_pool)")
+        observation_spec[self.key] = Bounded(0, 255, (*lead, C, H // self.factor, W // self.factor),
+                                             dtype=spec.dtype, device=spec.device)
+        return observation_spec
 
 
 class _Head(nn.Module):

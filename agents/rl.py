@@ -38,7 +38,7 @@ RULE_BASED = "rule-based"
 #: evaluation episodes use seeds EVAL_SEED_BASE + i (training seeds never reach them)
 EVAL_SEED_BASE = 10_000_000
 RL_FORMAT = "intersection-jam-rl"
-RL_VERSION = 1
+RL_VERSION = 2  # 2: the policy reads the max-pooled raster (raster_pool)
 
 TASKS: dict[str, dict[str, Any]] = {
     "unprotected-left": {
@@ -98,6 +98,9 @@ class RLConfig(ConfigBase):
     max_grad_norm: float = 0.5
     width: int = 64
     """Feature size of each encoder."""
+    raster_pool: int = 4
+    """The policy sees the ego's raster max-pooled by this factor (:class:`agents.policy.PoolRaster`;
+    4: the 100 x 100 raster as 25 x 25 cells of 2 m); 1 keeps it whole. It must divide the raster's sides."""
     seed: int = 0
     device: str = "cpu"
     """Where the policy trains."""
@@ -119,6 +122,7 @@ class RLConfig(ConfigBase):
         self._int_range("ppo_epochs", 1)
         self._int_range("minibatch_size", 1)
         self._int_range("width", 4, 4096)
+        self._int_range("raster_pool", 1, 64)
         self._int_range("seed", 0)
         if self.backend not in ("auto", "direct", "process", "ray"):
             _fail(cn, "backend", f"must be 'auto', 'direct', 'process' or 'ray', got {self.backend!r}")
@@ -215,6 +219,7 @@ def make_env(cfg: RLConfig, raster: dict | None = None, *, driver: str = "policy
     from envs.intersection_env import IntersectionEnv
 
     from .feature import PredictionFeature
+    from .policy import PoolRaster
 
     ec = task_env_config(cfg, raster, driver)
     n = cfg.envs_per_collector if n_envs is None else n_envs
@@ -227,6 +232,8 @@ def make_env(cfg: RLConfig, raster: dict | None = None, *, driver: str = "policy
 
     base = SerialEnv(n, one) if n > 1 else one()
     ts = [StepCounter(), RewardSum()]
+    if cfg.raster_pool > 1:
+        ts.insert(0, PoolRaster(cfg.raster_pool))
     if cfg.feature:
         ts.insert(0, PredictionFeature(predictor or cfg.predictor, top_m=cfg.top_m, device=cfg.predictor_device,
                                        bf16=cfg.predictor_bf16))
@@ -407,11 +414,13 @@ def train(cfg: RLConfig, out: str | os.PathLike, *, resume: bool = False, progre
             data = data.to(dev)
             stats = _batch_stats(data)
             losses = []
+            # advantages once per batch, from the values of the policy that collected it (as SB3 and
+            # CleanRL do); recomputing them every epoch ran the critic over every frame ppo_epochs times
+            with torch.no_grad():
+                gae(data)
+            rb.empty()
+            rb.extend(data.reshape(-1))
             for _ in range(cfg.ppo_epochs):
-                with torch.no_grad():
-                    gae(data)
-                rb.empty()
-                rb.extend(data.reshape(-1))
                 for _ in range(cfg.frames_per_batch // cfg.minibatch_size):
                     sub = rb.sample()
                     ld = loss_fn(sub)

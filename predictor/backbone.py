@@ -20,6 +20,7 @@ from dataclasses import dataclass
 
 import torch
 from torch import nn
+from torch.nn.utils.fusion import fuse_conv_bn_eval
 
 from .config_base import ConfigBase, fail
 
@@ -175,3 +176,27 @@ class RasterBackbone(nn.Module):
             new[k] = w
         self.load_state_dict(new)
 
+
+
+def fold_batchnorm(module: nn.Module) -> nn.Module:
+    """Fold, in place, every eval-mode ``BatchNorm2d`` that directly follows a ``Conv2d`` into that
+    convolution (``torch.nn.utils.fusion.fuse_conv_bn_eval``) and replace it by ``Identity``: the
+    pairs of :class:`RasterBackbone` (and torchvision's ResNet layout), i.e. adjacent entries of an
+    ``nn.Sequential`` and the attribute pairs ``conv``/``bn``, ``conv1``/``bn1`` ... ``conv3``/``bn3``.
+    Outputs are unchanged to float rounding; returns ``module``. Only for inference."""
+    if module.training:
+        raise ValueError("fold_batchnorm: the module is in training mode; folding uses the running "
+                         "statistics, so call .eval() first (and do not train the result)")
+    for child in module.children():
+        fold_batchnorm(child)
+    if isinstance(module, nn.Sequential):
+        for i in range(len(module) - 1):
+            if isinstance(module[i], nn.Conv2d) and isinstance(module[i + 1], nn.BatchNorm2d):
+                module[i] = fuse_conv_bn_eval(module[i], module[i + 1])
+                module[i + 1] = nn.Identity()
+    for suffix in ("", "1", "2", "3"):
+        conv, bn = getattr(module, f"conv{suffix}", None), getattr(module, f"bn{suffix}", None)
+        if isinstance(conv, nn.Conv2d) and isinstance(bn, nn.BatchNorm2d):
+            setattr(module, f"conv{suffix}", fuse_conv_bn_eval(conv, bn))
+            setattr(module, f"bn{suffix}", nn.Identity())
+    return module

@@ -41,6 +41,8 @@ metres, seconds, m/s, rad.
 
 from __future__ import annotations
 
+import copy
+import inspect
 from abc import ABC, abstractmethod
 from typing import Any
 
@@ -63,6 +65,18 @@ def mode_scores(out: dict[str, torch.Tensor]) -> torch.Tensor:
     return out["logits"] if "logits" in out else out["probs"]
 
 
+def top_modes(out: dict[str, torch.Tensor], m: int) -> dict[str, torch.Tensor]:
+    """``traj``, ``probs`` (and ``logits`` if present) of the ``min(m, K)`` best-ranked modes of a
+    prediction, most probable first."""
+    m = min(m, out["traj"].shape[1])
+    idx = mode_scores(out).topk(m, dim=-1).indices
+    sel = {"traj": out["traj"].gather(1, idx[..., None, None].expand(-1, -1, *out["traj"].shape[2:])),
+           "probs": out["probs"].gather(1, idx)}
+    if "logits" in out:
+        sel["logits"] = out["logits"].gather(1, idx)
+    return sel
+
+
 class Predictor(ABC):
     """A trajectory predictor (see the module docstring for the batch, the output, frames and units)."""
 
@@ -76,6 +90,15 @@ class Predictor(ABC):
     @abstractmethod
     def predict(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         """``{"traj": [B, K, F, 2], "probs": [B, K], ...}`` float32 on :attr:`device`, without gradients."""
+
+    def predict_top(self, batch: dict[str, torch.Tensor], m: int) -> dict[str, torch.Tensor]:
+        """The ``min(m, K)`` most probable modes, most probable first: ``traj`` [B, m, F, 2] and
+        ``probs`` [B, m] (their probabilities among all K modes), plus ``logits`` where the model has
+        them. This default ranks :meth:`predict`'s output by :func:`mode_scores`; a model that can
+        skip the other modes' work answers it faster (MHA-JAM decodes only the m it keeps)."""
+        if not isinstance(m, int) or isinstance(m, bool) or m < 1:
+            raise ValueError(f"{self.name}: predict_top needs m >= 1 modes, got {m!r}")
+        return top_modes(self.predict(batch), m)
 
     def to(self, device: str | torch.device) -> Predictor:
         """Compute and answer on ``device`` from now on; returns ``self``."""
@@ -119,13 +142,39 @@ class LearnedPredictor(Predictor):
         self.model.to(self.device)
         return self
 
+    def frozen(self) -> LearnedPredictor:
+        """A copy for serving (the RL feature): its own model in eval mode without gradients, every
+        BatchNorm folded into the convolution before it and the convolutions in channels_last
+        (:func:`predictor.backbone.fold_batchnorm`): the same outputs to float rounding, ~1.3x
+        faster on a CPU. Not for training (folding freezes the running statistics)."""
+        from .backbone import fold_batchnorm
+
+        model = fold_batchnorm(copy.deepcopy(self.model).eval().requires_grad_(False))
+        model.to(memory_format=torch.channels_last)
+        return LearnedPredictor(model, name=self.name, raster=self.raster, device=self.device, run=self.run)
+
     @torch.no_grad()
     def predict(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        return self._run(batch)
+
+    @torch.no_grad()
+    def predict_top(self, batch: dict[str, torch.Tensor], m: int) -> dict[str, torch.Tensor]:
+        if not isinstance(m, int) or isinstance(m, bool) or m < 1:
+            raise ValueError(f"{self.name}: predict_top needs m >= 1 modes, got {m!r}")
+        K = getattr(getattr(self.model, "config", None), "modes", None)
+        if K is None or "top" not in inspect.signature(self.model.forward).parameters:
+            return top_modes(self._run(batch), m)
+        return top_modes(self._run(batch, top=min(m, int(K))), m)  # already ranked: top_modes keeps the order
+
+    def _run(self, batch: dict[str, torch.Tensor], **kw: Any) -> dict[str, torch.Tensor]:
         b = {k: v.to(self.device) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
+        r = b.get("raster")
+        if isinstance(r, torch.Tensor) and r.ndim == 4:
+            r = b["raster"] = r.contiguous(memory_format=torch.channels_last)  # as the CNN runs fastest
         was_training = self.model.training
         self.model.eval()
         try:
-            out = self.model(b)
+            out = self.model(b, **kw)
         finally:
             self.model.train(was_training)
         for key in ("traj", "probs"):

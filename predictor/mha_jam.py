@@ -441,7 +441,11 @@ class MHAJAM(nn.Module):
             U = self._resamplers[(hw, f.dtype, f.device)] = resampling_matrix(hw, c.grid, f.dtype, f.device)
         return f.permute(0, 2, 3, 1).reshape(f.shape[0], -1, f.shape[1]), U
 
-    def forward(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    def forward(self, batch: dict[str, torch.Tensor], top: int | None = None) -> dict[str, torch.Tensor]:
+        """All L modes; with ``top=m``, only the m most probable, most probable first, and only those
+        decoded (the mode probabilities come from the contexts z before any decoding, so this equals
+        the full forward's top m exactly, at m / L of the decoder's cost: the RL feature's path).
+        ``probs`` then stay the probabilities over all L modes."""
         c = self.config
         hT, soc = self._agents(batch)
         fmap, U = self._map(batch) if self.uses_map else (None, None)
@@ -462,13 +466,24 @@ class MHAJAM(nn.Module):
         if self.mix is not None:
             A = self.mix(A.reshape(B, -1)).view(B, L, -1)
         z = torch.cat((hT[:, None].expand(-1, L, -1).to(A.dtype), A), -1)  # [B, L, zdim]
+        logits = self.prob(z.reshape(B, -1))
+        logits = logits if logits.dtype in (torch.float32, torch.float64) else logits.float()
+        probs = logits.softmax(-1)
+        alpha = alpha.view(B, L, M, N)
+        if top is not None:
+            if not 1 <= int(top) <= L:
+                raise ValueError(f"{type(self).__name__}: top must be in 1..{L} (the modes), got {top!r}")
+            idx = logits.topk(int(top), dim=-1).indices  # [B, m]
+            z = z.gather(1, idx[..., None].expand(-1, -1, z.shape[-1]))
+            logits, probs = logits.gather(1, idx), probs.gather(1, idx)
+            alpha = alpha.gather(1, idx[..., None, None].expand(-1, -1, M, N))
+            for k in [k for k in out if k.startswith("attention")]:
+                out[k] = out[k].gather(1, idx[..., None, None].expand(-1, -1, M, N))
+            L = int(top)
         hdec = self.decoder(z.reshape(B * L, -1), c.future_steps)  # [B L, F, H]
         gauss = gaussian_params(self.out(hdec), c.sigma_min, c.rho_limit,
                                 scale=c.output_scale_m).view(B, L, c.future_steps, 5)
-        logits = self.prob(z.reshape(B, -1))
-        logits = logits if logits.dtype in (torch.float32, torch.float64) else logits.float()
-        out.update({"traj": gauss[..., :2], "logits": logits, "probs": logits.softmax(-1), "gauss": gauss,
-                    "attention": alpha.view(B, L, M, N)})
+        out.update({"traj": gauss[..., :2], "logits": logits, "probs": probs, "gauss": gauss, "attention": alpha})
         return out
 
     def loss(self, out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:

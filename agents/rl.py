@@ -10,7 +10,8 @@ updates are seeded from (seed, iteration), and the envs are reset at each batch.
 Tasks (:data:`TASKS`) are env configs where prediction matters:
 
 * ``unprotected-left``: a left turn from a stop-controlled minor arm of an unsignalized junction,
-  across the major road's traffic in both directions, with pedestrians on the crosswalks;
+  across the major road's traffic in both directions, with pedestrians on the crosswalks (both left
+  tasks cost 0.05 per second, so that never entering the junction is not free);
 * ``permitted-left``: a left turn at a two-phase signal, yielding to oncoming traffic;
 * ``default``: the env's defaults with discrete actions (any route).
 """
@@ -43,13 +44,13 @@ RL_VERSION = 2  # 2: the policy reads the max-pooled raster (raster_pool)
 TASKS: dict[str, dict[str, Any]] = {
     "unprotected-left": {
         "action_mode": "discrete", "ego_route": "left", "ego_arm": "minor", "ego_start_distance_m": 25.0,
-        "ego_start_speed_mps": 4.0, "max_episode_s": 40.0,
+        "ego_start_speed_mps": 4.0, "max_episode_s": 40.0, "reward_time_per_s": -0.05,
         "world": {"layout": {"signalized": False},
                   "traffic": {"vehicle_demand_vphpl": 200.0, "pedestrian_rate_per_arm": 0.08}},
     },
     "permitted-left": {
         "action_mode": "discrete", "ego_route": "left", "ego_arm": "random", "ego_start_distance_m": 25.0,
-        "ego_start_speed_mps": 4.0, "max_episode_s": 40.0,
+        "ego_start_speed_mps": 4.0, "max_episode_s": 40.0, "reward_time_per_s": -0.05,
         "world": {"layout": {"signalized": True, "signal_plan": "two_phase"},
                   "traffic": {"pedestrian_rate_per_arm": 0.08}},
     },

@@ -18,7 +18,7 @@ from .world import STEER_MAX, World
 __all__ = ["IntersectionConfig", "IntersectionEnv", "Learner", "action_space"]
 
 ROUTES = ("random", *TURN_NAMES)
-REWARD_TERMS = ("progress", "arrival", "collision", "offroad", "comfort")
+REWARD_TERMS = ("progress", "arrival", "collision", "offroad", "comfort", "time")
 
 
 @dataclass(frozen=True)
@@ -69,6 +69,9 @@ class IntersectionConfig(ConfigBase):
     reward_offroad: float = -10.0
     reward_comfort: float = -0.002
     """Times the integral of (longitudinal^2 + lateral^2) acceleration over the step."""
+    reward_time_per_s: float = 0.0
+    """Per second of the episode (<= 0 makes waiting cost: without it a policy that never enters a
+    busy junction loses nothing; the RL tasks set it)."""
     offroad_tolerance_m: float = 0.3
     """How far a corner of the ego may stick out of the drivable area before it is off-road."""
     arrival_distance_m: float = 20.0
@@ -120,7 +123,8 @@ class IntersectionConfig(ConfigBase):
         self._int_range("episodes_per_world", 1)
         if not isinstance(self.observe_raster, bool):
             _fail(cn, "observe_raster", f"must be a bool, got {self.observe_raster!r}")
-        for n in ("reward_progress_per_m", "reward_arrival", "reward_collision", "reward_offroad", "reward_comfort"):
+        for n in ("reward_progress_per_m", "reward_arrival", "reward_collision", "reward_offroad", "reward_comfort",
+                  "reward_time_per_s"):
             v = getattr(self, n)
             if not isinstance(v, (int, float)) or not math.isfinite(v):
                 _fail(cn, n, f"must be a finite number, got {v!r}")
@@ -314,6 +318,7 @@ class Learner:
             "collision": cfg.reward_collision if collided else 0.0,
             "offroad": cfg.reward_offroad if offroad else 0.0,
             "comfort": cfg.reward_comfort * (a_lon**2 + a_lat**2) * dt,
+            "time": cfg.reward_time_per_s * dt,
         }
         terminated = collided or offroad or arrived
         info = {**{f"reward_{k}": v for k, v in terms.items()}, "progress_m": progress,
@@ -355,7 +360,7 @@ class IntersectionEnv(gym.Env):
     **Rewards** (each term in ``info["reward_<term>"]``): ``progress`` = 0.05 per metre along the
     route, ``arrival`` = +5 once ``arrival_distance_m`` past the junction, ``collision`` = -10,
     ``offroad`` = -10, ``comfort`` = -0.002 x integral of squared (longitudinal, lateral)
-    acceleration.
+    acceleration, ``time`` = ``reward_time_per_s`` (default 0) per second.
 
     **Info** (numbers only, so vector and TorchRL wrappers can stack it): the reward terms,
     ``progress_m``, ``speed_mps``, ``collided`` (with ``collided_vehicle`` and ``collided_pedestrian``

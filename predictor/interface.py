@@ -130,6 +130,7 @@ class LearnedPredictor(Predictor):
         self.needs_raster = bool(getattr(model, "needs_raster", True))
         self.raster = dict(raster) if raster is not None else None
         self.run = run
+        self.channels_last = False  # rasters go in channels_last (frozen() copies)
         first = next(iter(model.parameters()), None)
         if first is None:
             first = next(iter(model.buffers()), None)
@@ -151,7 +152,9 @@ class LearnedPredictor(Predictor):
 
         model = fold_batchnorm(copy.deepcopy(self.model).eval().requires_grad_(False))
         model.to(memory_format=torch.channels_last)
-        return LearnedPredictor(model, name=self.name, raster=self.raster, device=self.device, run=self.run)
+        out = LearnedPredictor(model, name=self.name, raster=self.raster, device=self.device, run=self.run)
+        out.channels_last = True
+        return out
 
     @torch.no_grad()
     def predict(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
@@ -169,8 +172,8 @@ class LearnedPredictor(Predictor):
     def _run(self, batch: dict[str, torch.Tensor], **kw: Any) -> dict[str, torch.Tensor]:
         b = {k: v.to(self.device) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
         r = b.get("raster")
-        if isinstance(r, torch.Tensor) and r.ndim == 4:
-            r = b["raster"] = r.contiguous(memory_format=torch.channels_last)  # as the CNN runs fastest
+        if self.channels_last and isinstance(r, torch.Tensor) and r.ndim == 4:
+            b["raster"] = r.contiguous(memory_format=torch.channels_last)  # the layout of frozen()'s convs
         was_training = self.model.training
         self.model.eval()
         try:

@@ -60,8 +60,9 @@ def test_reward_terms_and_episode_end():
     while True:
         obs, r, term, trunc, info = env.step(np.array([1.0, 0.0], np.float32))
         terms = {k: v for k, v in info.items() if k.startswith("reward_")}
-        assert set(terms) == {f"reward_{k}" for k in ("progress", "arrival", "collision", "offroad", "comfort")}
+        assert set(terms) == {f"reward_{k}" for k in ("progress", "arrival", "collision", "offroad", "comfort", "time")}
         assert r == pytest.approx(sum(terms.values()))
+        assert terms["reward_time"] == 0.0  # off by default
         total += r
         steps += 1
         if term or trunc:
@@ -69,6 +70,15 @@ def test_reward_terms_and_episode_end():
     assert steps <= 40
     with pytest.raises(RuntimeError, match="finished episode"):
         env.step(np.zeros(2, np.float32))
+
+
+def test_time_cost_is_charged_per_second():
+    env = IntersectionEnv(**{**FAST, "reward_time_per_s": -0.05})
+    env.reset(seed=2)
+    _, _, _, _, info = env.step(np.array([0.0, 0.0], np.float32))
+    assert info["reward_time"] == pytest.approx(-0.05 * env.config.steps_per_action * env.config.world.dt)
+    with pytest.raises(ValueError, match="reward_time_per_s"):
+        IntersectionEnv(reward_time_per_s=float("nan"))
 
 
 def _drive_to_8_mps(env, max_steps=200):

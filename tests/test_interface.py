@@ -119,3 +119,52 @@ def test_predictors_answer_on_their_device():
     for p in (ConstantVelocity().to("cuda"), LearnedPredictor(_model("mtp"), device="cuda")):
         out = p.predict(batch)
         assert out["traj"].device == out["probs"].device == p.device and p.device.type == "cuda"
+
+
+@pytest.mark.parametrize("name", sorted(MODELS))
+def test_predict_top_is_the_full_prediction_ranked(name):
+    """predict_top(m) = the m best-ranked modes of predict(), most probable first; MHA-JAM decodes
+    only those m (forward(top=m)) and must give the same numbers."""
+    from predictor.interface import top_modes
+
+    p = LearnedPredictor(_model(name).eval())
+    batch = _batch()
+    full = p.predict(batch)
+    K = full["traj"].shape[1]
+    for m in (1, 3, K + 2):
+        got = p.predict_top(batch, m)
+        want = top_modes(full, m)
+        assert got["traj"].shape == (B, min(m, K), F, 2)
+        for k in want:
+            torch.testing.assert_close(got[k], want[k], rtol=1e-5, atol=1e-5, msg=f"{name} {k} m={m}")
+        assert (got["probs"][:, :-1] >= got["probs"][:, 1:]).all()
+    with pytest.raises(ValueError, match="m >= 1"):
+        p.predict_top(batch, 0)
+
+
+def test_physics_predictors_answer_predict_top():
+    cv = ConstantVelocity()
+    out = cv.predict_top(_batch(), 3)
+    torch.testing.assert_close(out["traj"], cv.predict(_batch())["traj"][:, :1])
+
+
+@pytest.mark.parametrize("name", ["mha-jam", "mtp"])
+def test_frozen_copy_folds_batchnorm_and_answers_as_the_model(name):
+    from predictor.backbone import fold_batchnorm
+
+    m = _model(name)
+    for mod in m.modules():  # non-trivial running statistics, so folding has something to fold
+        if isinstance(mod, torch.nn.BatchNorm2d):
+            mod.running_mean.uniform_(-0.5, 0.5)
+            mod.running_var.uniform_(0.5, 2.0)
+    m.train()
+    p = LearnedPredictor(m)
+    fr = p.frozen()
+    assert not any(isinstance(x, torch.nn.BatchNorm2d) for x in fr.model.modules())
+    assert any(isinstance(x, torch.nn.BatchNorm2d) for x in m.modules()) and m.training  # the original untouched
+    batch = _batch()
+    want, got = p.predict(batch), fr.predict(batch)
+    for k in ("traj", "probs"):
+        torch.testing.assert_close(got[k], want[k], rtol=1e-4, atol=1e-4, msg=k)
+    with pytest.raises(ValueError, match="training mode"):
+        fold_batchnorm(_model(name).train())

@@ -139,6 +139,51 @@ def test_feature_equals_the_predictors_direct_output(mtp_run):
     assert (f["traj"][~f["mask"]] == 0).all() and (f["probs"][~f["mask"]] == 0).all()
 
 
+def test_feature_after_partial_resets_equals_a_fresh_forecast():
+    """In a batched env only the envs being reset are forecast on a reset; after a partial reset
+    every env's forecast (reset or kept) equals the transform applied afresh to its observation."""
+    cfg = RLConfig.from_dict({**TINY, "predictor": "cv", "neighbour_inputs": 4})
+    env = make_env(cfg, None)
+    feat = env.transform[[isinstance(t, PredictionFeature) for t in env.transform].index(True)]
+    env.set_seed(0)
+    td = env.reset()
+    checked = 0
+    for t in range(30):
+        td = env.rand_step(td)["next"].exclude("done", "terminated", "truncated")
+        if t % 5 != 4:
+            continue
+        keep = td.clone()
+        reset = torch.tensor([[t % 2 == 0], [t % 2 == 1]])  # one env reset, the other kept
+        out = env.reset(td.clone().set("_reset", reset))
+        fresh = feat._call(out.exclude("forecast").clone())
+        for k in ("traj", "probs", "mask"):
+            assert torch.allclose(out["forecast", k].float(), fresh["forecast", k].float(), atol=1e-6), (t, k)
+        kept = int(reset[0, 0])  # the env not reset keeps its entries
+        assert torch.equal(out["forecast", "traj"][kept], keep["forecast", "traj"][kept])
+        checked += int(out["neighbour_inputs", "valid"].any())
+        td = out
+    assert checked >= 3
+
+
+def test_pool_raster_max_pools_and_declares_its_spec():
+    from torchrl.envs.utils import check_env_specs
+
+    from agents.policy import PoolRaster
+
+    x = torch.randint(0, 256, (2, 9, 100, 100), dtype=torch.uint8)
+    got = PoolRaster(4)._apply_transform(x)
+    want = torch.nn.functional.max_pool2d(x.float(), 4).to(torch.uint8)
+    assert got.dtype == torch.uint8 and torch.equal(got, want)
+    env = make_env(RLConfig.from_dict(TINY), None)
+    check_env_specs(env)
+    assert env.observation_spec["raster"].shape == (2, 9, 25, 25)
+    assert make_env(RLConfig.from_dict({**TINY, "raster_pool": 1}), None).observation_spec["raster"].shape[-1] == 100
+    with pytest.raises(ValueError, match="factor 3 does not divide the 100x100 raster"):
+        make_env(RLConfig.from_dict({**TINY, "raster_pool": 3}), None)
+    with pytest.raises(ValueError, match="raster_pool"):
+        RLConfig(raster_pool=0)
+
+
 def test_feature_refuses_an_env_with_other_rasters(mtp_run):
     from torchrl.envs import GymWrapper, TransformedEnv
 

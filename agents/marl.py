@@ -25,17 +25,23 @@ __all__ = ["make_marl_env", "train_ippo"]
 GROUP = "vehicle"
 
 
-def make_marl_env(num_agents: int = 2, seed: int = 0, **env_kw: Any):
+def make_marl_env(num_agents: int = 2, seed: int = 0, raster_pool: int = 4, **env_kw: Any):
     """The PettingZoo ParallelEnv ``jam/intersection-v1`` (discrete actions) as a TorchRL env whose
-    agents form one group, ``"vehicle"``."""
+    agents form one group, ``"vehicle"``; their rasters (with ``observe_raster``) max-pooled by
+    ``raster_pool`` as the single-ego policy sees them (:class:`agents.policy.PoolRaster`)."""
     from torchrl.envs.libs.pettingzoo import PettingZooWrapper
-    from torchrl.envs.transforms import RewardSum, TransformedEnv
+    from torchrl.envs.transforms import Compose, RewardSum, TransformedEnv
 
     from envs.intersection_v1 import parallel_env
 
     pz = parallel_env(num_agents=num_agents, **{"action_mode": "discrete", **env_kw})
     env = PettingZooWrapper(pz, categorical_actions=True, use_mask=True, seed=seed)
-    return TransformedEnv(env, RewardSum(in_keys=[(GROUP, "reward")], out_keys=[(GROUP, "episode_reward")]))
+    from .policy import PoolRaster
+
+    ts = [RewardSum(in_keys=[(GROUP, "reward")], out_keys=[(GROUP, "episode_reward")])]
+    if raster_pool > 1 and "raster" in env.observation_spec[GROUP, "observation"].keys():
+        ts.insert(0, PoolRaster(raster_pool, key=(GROUP, "observation", "raster")))
+    return TransformedEnv(env, Compose(*ts))
 
 
 def train_ippo(frames: int = 2048, num_agents: int = 2, frames_per_batch: int = 256, ppo_epochs: int = 2,

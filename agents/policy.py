@@ -97,7 +97,7 @@ class PoolRaster(Transform):
     (lane markings, crosswalk edges, small agents) that average pooling or striding would drop.
     ``factor`` must divide H and W."""
 
-    def __init__(self, factor: int, key: str = "raster"):
+    def __init__(self, factor: int, key: str | tuple[str, ...] = "raster"):
         if not isinstance(factor, int) or isinstance(factor, bool) or factor < 1:
             raise ValueError(f"PoolRaster: factor must be an int >= 1, got {factor!r}")
         super().__init__(in_keys=[key], out_keys=[key])

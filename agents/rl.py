@@ -224,6 +224,10 @@ def make_env(cfg: RLConfig, raster: dict | None = None, *, driver: str = "policy
 
     ec = task_env_config(cfg, raster, driver)
     n = cfg.envs_per_collector if n_envs is None else n_envs
+    rc = ec.world.raster
+    if ec.observe_raster and (rc.height % cfg.raster_pool or rc.width % cfg.raster_pool):
+        raise ValueError(f"RLConfig: raster_pool {cfg.raster_pool} does not divide the env's "
+                         f"{rc.height}x{rc.width} raster")
 
     def one():
         e = GymWrapper(IntersectionEnv(render_mode="rgb_array" if render else None, **ec.to_dict()),

@@ -178,10 +178,15 @@ def test_pool_raster_max_pools_and_declares_its_spec():
     check_env_specs(env)
     assert env.observation_spec["raster"].shape == (2, 9, 25, 25)
     assert make_env(RLConfig.from_dict({**TINY, "raster_pool": 1}), None).observation_spec["raster"].shape[-1] == 100
-    with pytest.raises(ValueError, match="factor 3 does not divide the 100x100 raster"):
+    with pytest.raises(ValueError, match="raster_pool 3 does not divide the env's 100x100 raster"):
         make_env(RLConfig.from_dict({**TINY, "raster_pool": 3}), None)
     with pytest.raises(ValueError, match="raster_pool"):
         RLConfig(raster_pool=0)
+    from agents.marl import make_marl_env  # the PettingZoo group's rasters too
+
+    menv = make_marl_env(2, 0, observe_raster=True)
+    check_env_specs(menv)
+    assert menv.observation_spec["vehicle", "observation", "raster"].shape == (2, 9, 25, 25)
 
 
 def test_feature_refuses_an_env_with_other_rasters(mtp_run):

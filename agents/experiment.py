@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from .rl import RULE_BASED, RLConfig, evaluate, load_rl_checkpoint, summarize, train
+from .rl import RULE_BASED, RLConfig, evaluate, load_rl_checkpoint, rate_difference, summarize, train
 
 __all__ = ["run_experiment"]
 
@@ -42,6 +42,32 @@ def _curve(run: Path, window: int = 5) -> dict[str, list[float]]:
               else float("nan") for i in range(len(v))]
         out[k] = sm
     return out
+
+
+def plateau(out: Path, arm: str, seeds: tuple[int, ...], frac: float = 0.25) -> dict[str, Any]:
+    """Has the arm stopped improving? The training episodes' mean return, success and collision rates
+    over the last ``frac`` of each run's iterations against the ``frac`` before, pooled over seeds
+    (weighted by episodes)."""
+    def window(rows, lo, hi):
+        sel = rows[lo:hi]
+        n = sum(r["episodes"] for r in sel)
+        return {k: (sum(r[k] * r["episodes"] for r in sel) / n if n else float("nan"))
+                for k in ("episode_return", "arrived", "collided")}, n
+    last, prev = [], []
+    for seed in seeds:
+        rows = [json.loads(x) for x in (out / f"{arm.replace('+', '-')}-s{seed}" / "metrics.jsonl").read_text().splitlines()
+                if x.strip()]
+        rows = [r for r in rows if r.get("episodes")]
+        w = max(1, int(round(len(rows) * frac)))
+        last.append(window(rows, len(rows) - w, len(rows)))
+        prev.append(window(rows, len(rows) - 2 * w, len(rows) - w))
+
+    def pool(ws):
+        n = sum(k for _, k in ws)
+        return {key: sum(v[key] * k for v, k in ws) / n if n else float("nan") for key in ("episode_return", "arrived",
+                                                                                            "collided")}
+    a, b = pool(last), pool(prev)
+    return {"fraction": frac, "last": a, "before": b, "change": {k: a[k] - b[k] for k in a}}
 
 
 def run_experiment(out: str | Path, *, predictor: str, frames: int, seeds: tuple[int, ...] = (0, 1, 2),
@@ -71,8 +97,15 @@ def run_experiment(out: str | Path, *, predictor: str, frames: int, seeds: tuple
         arms[arm] = {**{k: v for k, v in pooled.items() if k != "per_episode"}, "per_seed": per_seed}
         rows_by_arm[arm] = rows
         curves[arm] = cs
+    effect = {}
+    for name, key in (("collision", "collided"), ("success", "arrived")):
+        a, b = rows_by_arm["ppo+feature"], rows_by_arm["ppo"]
+        d, lo, hi = rate_difference(sum(r[key] for r in a), len(a), sum(r[key] for r in b), len(b))
+        effect[name] = {"difference": d, "ci95": [lo, hi]}
     report = {"task": task, "frames": frames, "seeds": list(seeds), "episodes_per_policy": episodes,
-              "predictor": predictor, "config": base.to_dict(), "arms": arms, "curves": curves}
+              "predictor": predictor, "config": base.to_dict(), "arms": arms,
+              "feature_minus_ppo": effect, "plateau": {arm: plateau(out, arm, seeds) for arm in ("ppo", "ppo+feature")},
+              "curves": curves}
     results.mkdir(parents=True, exist_ok=True)
     _write(report, results)
     return report
@@ -107,6 +140,18 @@ def _write(rep: dict, results: Path) -> None:
         ps = rep["arms"][name]["per_seed"]
         lines.append(f"- {name}: " + ", ".join(f"seed {s}: {p['success']:.2f} / {p['collision']:.2f}"
                                               for s, p in zip(rep["seeds"], ps, strict=True)))
+    e = rep.get("feature_minus_ppo")
+    if e:
+        c, sc = e["collision"], e["success"]
+        lines += ["", f"Feature minus no feature (pooled episodes, 95% Newcombe interval): collision rate "
+                  f"{c['difference']:+.3f} [{c['ci95'][0]:+.3f}, {c['ci95'][1]:+.3f}], success rate "
+                  f"{sc['difference']:+.3f} [{sc['ci95'][0]:+.3f}, {sc['ci95'][1]:+.3f}]."]
+    for name, pl in rep.get("plateau", {}).items():
+        ch, f = pl["change"], pl["fraction"]
+        lines += ["", f"Plateau check, {name}: training episodes of the last {f:.0%} of iterations against the "
+                  f"{f:.0%} before: return {pl['before']['episode_return']:.2f} -> {pl['last']['episode_return']:.2f}, "
+                  f"success {pl['before']['arrived']:.2f} -> {pl['last']['arrived']:.2f}, collision "
+                  f"{pl['before']['collided']:.2f} -> {pl['last']['collided']:.2f}."]
     lines += ["", "![learning curves](rl_curves.png)", ""]
     tmp = results / ".rl.md.tmp"
     tmp.write_text("\n".join(lines))

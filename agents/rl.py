@@ -543,6 +543,15 @@ def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
     return (max(0.0, c - h), min(1.0, c + h))
 
 
+def rate_difference(k1: int, n1: int, k2: int, n2: int) -> tuple[float, float, float]:
+    """k1/n1 - k2/n2 with its 95% interval (Newcombe's hybrid score interval from the two Wilson
+    intervals: better coverage than the normal approximation at small counts and rates near 0)."""
+    p1, p2 = k1 / max(n1, 1), k2 / max(n2, 1)
+    (l1, u1), (l2, u2) = wilson(k1, n1), wilson(k2, n2)
+    d = p1 - p2
+    return d, d - math.sqrt((p1 - l1) ** 2 + (u2 - p2) ** 2), d + math.sqrt((u1 - p1) ** 2 + (p2 - l2) ** 2)
+
+
 def summarize(rows: list[dict], **meta) -> dict[str, Any]:
     n = len(rows)
     out: dict[str, Any] = {**meta, "episodes": n}

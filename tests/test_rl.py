@@ -261,6 +261,13 @@ def test_rule_based_ego_drives_itself_and_reaches_its_goal():
     assert rep["collision"] == 0
 
 
+def test_rate_difference_is_newcombes_interval():
+    from agents.rl import rate_difference
+
+    d, lo, hi = rate_difference(56, 70, 48, 80)  # Newcombe (1998), Stat. Med. 17, example (method 10)
+    assert d == pytest.approx(0.2) and lo == pytest.approx(0.0524, abs=5e-4) and hi == pytest.approx(0.3339, abs=5e-4)
+
+
 def test_rl_config_errors_name_the_field():
     with pytest.raises(ValueError, match="RLConfig.task"):
         RLConfig(task="nowhere")
@@ -351,7 +358,9 @@ def test_experiment_trains_the_arms_and_writes_the_report(tmp_path):
     assert all(rep["arms"][a]["episodes"] == 2 for a in rep["arms"])
     for f in ("rl.md", "rl.json", "rl_curves.png"):
         assert (tmp_path / "res" / f).stat().st_size > 0
-    assert "| ppo+feature |" in (tmp_path / "res" / "rl.md").read_text()
+    md = (tmp_path / "res" / "rl.md").read_text()
+    assert "| ppo+feature |" in md and "Feature minus no feature" in md and "Plateau check, ppo:" in md
+    assert set(rep["feature_minus_ppo"]) == {"collision", "success"} and set(rep["plateau"]) == {"ppo", "ppo+feature"}
     # a second call keeps the finished runs (no retraining) and rewrites the same report
     mtime = (tmp_path / "runs" / "ppo-s0" / "last.pt").stat().st_mtime
     run_experiment(tmp_path / "runs", predictor="cv", frames=64, seeds=(0,), episodes=2, overrides=over,

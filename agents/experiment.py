@@ -55,8 +55,8 @@ def plateau(out: Path, arm: str, seeds: tuple[int, ...], frac: float = 0.25) -> 
                 for k in ("episode_return", "arrived", "collided")}, n
     last, prev = [], []
     for seed in seeds:
-        rows = [json.loads(x) for x in (out / f"{arm.replace('+', '-')}-s{seed}" / "metrics.jsonl").read_text().splitlines()
-                if x.strip()]
+        path = out / f"{arm.replace('+', '-')}-s{seed}" / "metrics.jsonl"
+        rows = [json.loads(x) for x in path.read_text().splitlines() if x.strip()]
         rows = [r for r in rows if r.get("episodes")]
         w = max(1, int(round(len(rows) * frac)))
         last.append(window(rows, len(rows) - w, len(rows)))
@@ -147,7 +147,7 @@ def _write(rep: dict, results: Path) -> None:
                   f"{c['difference']:+.3f} [{c['ci95'][0]:+.3f}, {c['ci95'][1]:+.3f}], success rate "
                   f"{sc['difference']:+.3f} [{sc['ci95'][0]:+.3f}, {sc['ci95'][1]:+.3f}]."]
     for name, pl in rep.get("plateau", {}).items():
-        ch, f = pl["change"], pl["fraction"]
+        f = pl["fraction"]
         lines += ["", f"Plateau check, {name}: training episodes of the last {f:.0%} of iterations against the "
                   f"{f:.0%} before: return {pl['before']['episode_return']:.2f} -> {pl['last']['episode_return']:.2f}, "
                   f"success {pl['before']['arrived']:.2f} -> {pl['last']['arrived']:.2f}, collision "

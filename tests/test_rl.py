@@ -146,22 +146,28 @@ def test_feature_after_partial_resets_equals_a_fresh_forecast():
     env = make_env(cfg, None)
     feat = env.transform[[isinstance(t, PredictionFeature) for t in env.transform].index(True)]
     env.set_seed(0)
+    torch.manual_seed(0)
     td = env.reset()
     checked = 0
     for t in range(30):
-        td = env.rand_step(td)["next"].exclude("done", "terminated", "truncated")
-        if t % 5 != 4:
-            continue
-        keep = td.clone()
-        reset = torch.tensor([[t % 2 == 0], [t % 2 == 1]])  # one env reset, the other kept
-        out = env.reset(td.clone().set("_reset", reset))
-        fresh = feat._call(out.exclude("forecast").clone())
-        for k in ("traj", "probs", "mask"):
-            assert torch.allclose(out["forecast", k].float(), fresh["forecast", k].float(), atol=1e-6), (t, k)
-        kept = int(reset[0, 0])  # the env not reset keeps its entries
-        assert torch.equal(out["forecast", "traj"][kept], keep["forecast", "traj"][kept])
-        checked += int(out["neighbour_inputs", "valid"].any())
-        td = out
+        nxt = env.rand_step(td)["next"]
+        reset = nxt["done"].clone()  # [2, 1]: an env whose episode ended must be reset
+        if t % 5 == 4 and not reset.any():
+            reset[t % 2] = True  # and every 5 steps one is reset anyway
+        if reset.all():
+            td = env.reset()
+        elif reset.any():
+            keep = nxt.clone()
+            out = env.reset(nxt.exclude("done", "terminated", "truncated").clone().set("_reset", reset))
+            fresh = feat._call(out.exclude("forecast").clone())
+            for k in ("traj", "probs", "mask"):
+                assert torch.allclose(out["forecast", k].float(), fresh["forecast", k].float(), atol=1e-6), (t, k)
+            kept = int(reset[0, 0])  # the env not reset keeps its entries
+            assert torch.equal(out["forecast", "traj"][kept], keep["forecast", "traj"][kept])
+            checked += int(out["neighbour_inputs", "valid"].any())
+            td = out
+        else:
+            td = nxt
     assert checked >= 3
 
 

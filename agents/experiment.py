@@ -47,27 +47,22 @@ def _curve(run: Path, window: int = 5) -> dict[str, list[float]]:
 def plateau(out: Path, arm: str, seeds: tuple[int, ...], frac: float = 0.25) -> dict[str, Any]:
     """Has the arm stopped improving? The training episodes' mean return, success and collision rates
     over the last ``frac`` of each run's iterations against the ``frac`` before, pooled over seeds
-    (weighted by episodes)."""
-    def window(rows, lo, hi):
-        sel = rows[lo:hi]
-        n = sum(r["episodes"] for r in sel)
-        return {k: (sum(r[k] * r["episodes"] for r in sel) / n if n else float("nan"))
-                for k in ("episode_return", "arrived", "collided")}, n
+    (each iteration weighted by its episodes)."""
+    keys = ("episode_return", "arrived", "collided")
     last, prev = [], []
     for seed in seeds:
         path = out / f"{arm.replace('+', '-')}-s{seed}" / "metrics.jsonl"
-        rows = [json.loads(x) for x in path.read_text().splitlines() if x.strip()]
-        rows = [r for r in rows if r.get("episodes")]
+        rows = [r for r in (json.loads(x) for x in path.read_text().splitlines() if x.strip()) if r.get("episodes")]
         w = max(1, int(round(len(rows) * frac)))
-        last.append(window(rows, len(rows) - w, len(rows)))
-        prev.append(window(rows, len(rows) - 2 * w, len(rows) - w))
+        last += rows[len(rows) - w:]
+        prev += rows[max(0, len(rows) - 2 * w): len(rows) - w]
 
-    def pool(ws):
-        n = sum(k for _, k in ws)
-        return {key: sum(v[key] * k for v, k in ws) / n if n else float("nan") for key in ("episode_return", "arrived",
-                                                                                            "collided")}
-    a, b = pool(last), pool(prev)
-    return {"fraction": frac, "last": a, "before": b, "change": {k: a[k] - b[k] for k in a}}
+    def mean(rows: list[dict]) -> dict[str, float]:
+        n = sum(r["episodes"] for r in rows)
+        return {k: sum(r[k] * r["episodes"] for r in rows) / n if n else float("nan") for k in keys}
+
+    a, b = mean(last), mean(prev)
+    return {"fraction": frac, "last": a, "before": b, "change": {k: a[k] - b[k] for k in keys}}
 
 
 def run_experiment(out: str | Path, *, predictor: str, frames: int, seeds: tuple[int, ...] = (0, 1, 2),

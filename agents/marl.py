@@ -34,10 +34,10 @@ def make_marl_env(num_agents: int = 2, seed: int = 0, raster_pool: int = 4, **en
 
     from envs.intersection_v1 import parallel_env
 
-    pz = parallel_env(num_agents=num_agents, **{"action_mode": "discrete", **env_kw})
-    env = PettingZooWrapper(pz, categorical_actions=True, use_mask=True, seed=seed)
     from .policy import PoolRaster
 
+    pz = parallel_env(num_agents=num_agents, **{"action_mode": "discrete", **env_kw})
+    env = PettingZooWrapper(pz, categorical_actions=True, use_mask=True, seed=seed)
     ts = [RewardSum(in_keys=[(GROUP, "reward")], out_keys=[(GROUP, "episode_reward")])]
     if raster_pool > 1 and "raster" in env.observation_spec[GROUP, "observation"].keys():
         ts.insert(0, PoolRaster(raster_pool, key=(GROUP, "observation", "raster")))

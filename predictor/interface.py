@@ -98,7 +98,11 @@ class Predictor(ABC):
         skip the other modes' work answers it faster (MHA-JAM decodes only the m it keeps)."""
         if not isinstance(m, int) or isinstance(m, bool) or m < 1:
             raise ValueError(f"{self.name}: predict_top needs m >= 1 modes, got {m!r}")
-        return top_modes(self.predict(batch), m)
+        return top_modes(self._predict_for_top(batch, m), m)
+
+    def _predict_for_top(self, batch: dict[str, torch.Tensor], m: int) -> dict[str, torch.Tensor]:
+        """A prediction holding at least the m best modes (default: all of them, :meth:`predict`)."""
+        return self.predict(batch)
 
     def to(self, device: str | torch.device) -> Predictor:
         """Compute and answer on ``device`` from now on; returns ``self``."""
@@ -131,6 +135,9 @@ class LearnedPredictor(Predictor):
         self.raster = dict(raster) if raster is not None else None
         self.run = run
         self.channels_last = False  # rasters go in channels_last (frozen() copies)
+        # L where the model's forward can decode only its top modes (MHAJAM.forward(top=)), else None
+        modes = getattr(getattr(model, "config", None), "modes", None)
+        self._modes = int(modes) if modes is not None and "top" in inspect.signature(model.forward).parameters else None
         first = next(iter(model.parameters()), None)
         if first is None:
             first = next(iter(model.buffers()), None)
@@ -161,13 +168,10 @@ class LearnedPredictor(Predictor):
         return self._run(batch)
 
     @torch.no_grad()
-    def predict_top(self, batch: dict[str, torch.Tensor], m: int) -> dict[str, torch.Tensor]:
-        if not isinstance(m, int) or isinstance(m, bool) or m < 1:
-            raise ValueError(f"{self.name}: predict_top needs m >= 1 modes, got {m!r}")
-        K = getattr(getattr(self.model, "config", None), "modes", None)
-        if K is None or "top" not in inspect.signature(self.model.forward).parameters:
-            return top_modes(self._run(batch), m)
-        return top_modes(self._run(batch, top=min(m, int(K))), m)  # already ranked: top_modes keeps the order
+    def _predict_for_top(self, batch: dict[str, torch.Tensor], m: int) -> dict[str, torch.Tensor]:
+        if self._modes is None:  # the model decodes every mode
+            return self._run(batch)
+        return self._run(batch, top=min(m, self._modes))  # already ranked: top_modes keeps the order
 
     def _run(self, batch: dict[str, torch.Tensor], **kw: Any) -> dict[str, torch.Tensor]:
         b = {k: v.to(self.device) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}

@@ -3,12 +3,14 @@
 Three arms at the same evaluation seeds: the rule-based ego (the scripted driver model in the ego
 seat), PPO without the feature and PPO with it, each PPO arm over several training seeds at the
 same frame budget. :func:`run_experiment` trains what is missing (a half-done run resumes, a
-finished one is kept), evaluates every run, and writes ``rl.md``, ``rl.json`` and
+finished one is kept), evaluates every run (an evaluation is kept beside its checkpoint and reused
+while the checkpoint is unchanged: :func:`evaluate_run`), and writes ``rl.md``, ``rl.json`` and
 ``rl_curves.png`` (learning curves: success and collision rate against frames).
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 from pathlib import Path
 from typing import Any
@@ -17,7 +19,7 @@ import numpy as np
 
 from .rl import RULE_BASED, RLConfig, evaluate, load_rl_checkpoint, rate_difference, summarize, train
 
-__all__ = ["run_experiment"]
+__all__ = ["evaluate_run", "run_experiment"]
 
 ARMS = ("rule-based", "ppo", "ppo+feature")
 
@@ -30,6 +32,26 @@ def _train_run(cfg: RLConfig, run: Path, progress: bool) -> None:
         train(cfg, run, resume=True, progress=progress)
     else:
         train(cfg, run, progress=progress)
+
+
+def evaluate_run(run: str | Path, episodes: int, progress: bool = True) -> dict[str, Any]:
+    """:func:`agents.rl.evaluate` of an RL run, kept beside its checkpoint in
+    ``evaluation-{episodes}.json`` with the checkpoint's SHA-256: a later call (a resumed experiment,
+    or seeds evaluated in parallel processes before :func:`run_experiment` gathers them) reuses it
+    while ``last.pt`` is unchanged, and evaluates again once the run has trained further. The key is
+    the checkpoint alone: delete the evaluation files after changing the env's code."""
+    run = Path(run)
+    digest = hashlib.sha256((run / "last.pt").read_bytes()).hexdigest()
+    path = run / f"evaluation-{episodes}.json"
+    if path.exists():
+        cached = json.loads(path.read_text())
+        if cached.get("checkpoint_sha256") == digest and cached.get("episodes") == episodes:
+            return cached["evaluation"]
+    ev = evaluate(run, episodes, progress=progress)
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps({"checkpoint_sha256": digest, "episodes": episodes, "evaluation": ev}))
+    tmp.replace(path)
+    return ev
 
 
 def _curve(run: Path, window: int = 5) -> dict[str, list[float]]:
@@ -84,7 +106,7 @@ def run_experiment(out: str | Path, *, predictor: str, frames: int, seeds: tuple
             cfg = base.replace(predictor=pred, seed=seed)
             run = out / f"{arm.replace('+', '-')}-s{seed}"
             _train_run(cfg, run, progress)
-            ev = evaluate(run, episodes, progress=progress)
+            ev = evaluate_run(run, episodes, progress=progress)
             per_seed.append({k: v for k, v in ev.items() if k != "per_episode"})
             rows += ev["per_episode"]
             cs.append(_curve(run))

@@ -354,7 +354,7 @@ def test_pettingzoo_env_trains_shared_parameter_ippo_through_torchrl(tmp_path):
     assert ck["num_agents"] == 2 and ck["actor"]
 
 
-def test_experiment_trains_the_arms_and_writes_the_report(tmp_path):
+def test_experiment_trains_the_arms_and_writes_the_report(tmp_path, monkeypatch):
     from agents.experiment import run_experiment
 
     over = {k: v for k, v in TINY.items() if k != "frames"}
@@ -367,11 +367,33 @@ def test_experiment_trains_the_arms_and_writes_the_report(tmp_path):
     md = (tmp_path / "res" / "rl.md").read_text()
     assert "| ppo+feature |" in md and "Feature minus no feature" in md and "Plateau check, ppo:" in md
     assert set(rep["feature_minus_ppo"]) == {"collision", "success"} and set(rep["plateau"]) == {"ppo", "ppo+feature"}
-    # a second call keeps the finished runs (no retraining) and rewrites the same report
-    mtime = (tmp_path / "runs" / "ppo-s0" / "last.pt").stat().st_mtime
-    run_experiment(tmp_path / "runs", predictor="cv", frames=64, seeds=(0,), episodes=2, overrides=over,
+    # a second call keeps the finished runs (no retraining) and their evaluations (not run again)
+    run = tmp_path / "runs" / "ppo-s0"
+    mtime = (run / "last.pt").stat().st_mtime
+    cached = run / "evaluation-2.json"
+    first = json.loads(cached.read_text())
+    assert first["evaluation"]["episodes"] == 2
+    import agents.experiment as experiment
+
+    real = experiment.evaluate
+
+    def no_run_evaluation(policy, *a, **k):
+        if str(policy) != experiment.RULE_BASED:
+            raise AssertionError(f"the cached evaluation of {policy} was run again")
+        return real(policy, *a, **k)
+
+    monkeypatch.setattr(experiment, "evaluate", no_run_evaluation)
+    rep2 = run_experiment(tmp_path / "runs", predictor="cv", frames=64, seeds=(0,), episodes=2, overrides=over,
+                          results=tmp_path / "res", progress=False)
+    assert (run / "last.pt").stat().st_mtime == mtime
+    assert rep2["arms"] == rep["arms"]
+    # training further changes the checkpoint, so its evaluation runs again
+    monkeypatch.undo()
+    run_experiment(tmp_path / "runs", predictor="cv", frames=128, seeds=(0,), episodes=2, overrides=over,
                    results=tmp_path / "res", progress=False)
-    assert (tmp_path / "runs" / "ppo-s0" / "last.pt").stat().st_mtime == mtime
+    assert (run / "last.pt").stat().st_mtime != mtime
+    assert json.loads(cached.read_text())["checkpoint_sha256"] != first["checkpoint_sha256"]
+    assert not list(run.glob(".*.tmp"))
 
 
 def test_pettingzoo_env_with_neighbour_inputs_passes_parallel_api_test():

@@ -69,7 +69,10 @@ def _curve(run: Path, window: int = 5) -> dict[str, list[float]]:
 def plateau(out: Path, arm: str, seeds: tuple[int, ...], frac: float = 0.25) -> dict[str, Any]:
     """Has the arm stopped improving? The training episodes' mean return, success and collision rates
     over the last ``frac`` of each run's iterations against the ``frac`` before, pooled over seeds
-    (each iteration weighted by its episodes)."""
+    (each iteration weighted by its episodes), with a 95% interval on each change (normal
+    approximation over iterations: the weighted variance of the iterations' means over the effective
+    number of iterations, per window). ``improving`` is True where the return's interval lies above
+    zero: the arm had not stopped improving."""
     keys = ("episode_return", "arrived", "collided")
     last, prev = [], []
     for seed in seeds:
@@ -79,12 +82,24 @@ def plateau(out: Path, arm: str, seeds: tuple[int, ...], frac: float = 0.25) -> 
         last += rows[len(rows) - w:]
         prev += rows[max(0, len(rows) - 2 * w): len(rows) - w]
 
-    def mean(rows: list[dict]) -> dict[str, float]:
-        n = sum(r["episodes"] for r in rows)
-        return {k: sum(r[k] * r["episodes"] for r in rows) / n if n else float("nan") for k in keys}
+    def stats(rows: list[dict]) -> tuple[dict[str, float], dict[str, float]]:
+        w = np.array([r["episodes"] for r in rows], float)
+        if not w.sum():
+            return {k: float("nan") for k in keys}, {k: float("nan") for k in keys}
+        n_eff = w.sum() ** 2 / (w ** 2).sum()
+        mean, var = {}, {}
+        for k in keys:
+            x = np.array([r[k] for r in rows], float)
+            mean[k] = float((w * x).sum() / w.sum())
+            var[k] = float((w * (x - mean[k]) ** 2).sum() / w.sum() / max(n_eff - 1.0, 1.0))
+        return mean, var
 
-    a, b = mean(last), mean(prev)
-    return {"fraction": frac, "last": a, "before": b, "change": {k: a[k] - b[k] for k in keys}}
+    (a, va), (b, vb) = stats(last), stats(prev)
+    change = {k: a[k] - b[k] for k in keys}
+    half = {k: 1.959964 * float(np.sqrt(va[k] + vb[k])) for k in keys}
+    ci = {k: [change[k] - half[k], change[k] + half[k]] for k in keys}
+    return {"fraction": frac, "last": a, "before": b, "change": change, "change_ci95": ci,
+            "improving": bool(ci["episode_return"][0] > 0)}
 
 
 def run_experiment(out: str | Path, *, predictor: str, frames: int, seeds: tuple[int, ...] = (0, 1, 2),
@@ -165,10 +180,19 @@ def _write(rep: dict, results: Path) -> None:
                   f"{sc['difference']:+.3f} [{sc['ci95'][0]:+.3f}, {sc['ci95'][1]:+.3f}]."]
     for name, pl in rep.get("plateau", {}).items():
         f = pl["fraction"]
+        def rng(k: str, pl: dict = pl) -> str:
+            ci = pl.get("change_ci95")
+            return f" (change {pl['change'][k]:+.2f} [{ci[k][0]:+.2f}, {ci[k][1]:+.2f}])" if ci else ""
+
+        verdict = ""
+        if "improving" in pl:
+            verdict = (" The return was still rising (its interval lies above zero): not yet at a plateau."
+                       if pl["improving"] else " No significant rise in return (its interval reaches zero or below).")
         lines += ["", f"Plateau check, {name}: training episodes of the last {f:.0%} of iterations against the "
-                  f"{f:.0%} before: return {pl['before']['episode_return']:.2f} -> {pl['last']['episode_return']:.2f}, "
-                  f"success {pl['before']['arrived']:.2f} -> {pl['last']['arrived']:.2f}, collision "
-                  f"{pl['before']['collided']:.2f} -> {pl['last']['collided']:.2f}."]
+                  f"{f:.0%} before (95% intervals over iterations): return {pl['before']['episode_return']:.2f} -> "
+                  f"{pl['last']['episode_return']:.2f}{rng('episode_return')}, success {pl['before']['arrived']:.2f} "
+                  f"-> {pl['last']['arrived']:.2f}{rng('arrived')}, collision {pl['before']['collided']:.2f} -> "
+                  f"{pl['last']['collided']:.2f}{rng('collided')}.{verdict}"]
     lines += ["", "![learning curves](rl_curves.png)", ""]
     tmp = results / ".rl.md.tmp"
     tmp.write_text("\n".join(lines))

@@ -366,6 +366,7 @@ def test_experiment_trains_the_arms_and_writes_the_report(tmp_path, monkeypatch)
         assert (tmp_path / "res" / f).stat().st_size > 0
     md = (tmp_path / "res" / "rl.md").read_text()
     assert "| ppo+feature |" in md and "Feature minus no feature" in md and "Plateau check, ppo:" in md
+    assert "95% intervals over iterations" in md and isinstance(rep["plateau"]["ppo"]["improving"], bool)
     assert set(rep["feature_minus_ppo"]) == {"collision", "success"} and set(rep["plateau"]) == {"ppo", "ppo+feature"}
     # a second call keeps the finished runs (no retraining) and their evaluations (not run again)
     run = tmp_path / "runs" / "ppo-s0"
@@ -394,6 +395,28 @@ def test_experiment_trains_the_arms_and_writes_the_report(tmp_path, monkeypatch)
     assert (run / "last.pt").stat().st_mtime != mtime
     assert json.loads(cached.read_text())["checkpoint_sha256"] != first["checkpoint_sha256"]
     assert not list(run.glob(".*.tmp"))
+
+
+def test_plateau_check_tells_a_rising_curve_from_a_flat_one(tmp_path):
+    from agents.experiment import plateau
+
+    rng = np.random.default_rng(0)
+    for arm, slope in (("flat", 0.0), ("rising", 0.05)):
+        for seed in (0, 1):
+            run = tmp_path / f"{arm}-s{seed}"
+            run.mkdir()
+            rows = [{"iteration": i, "frames": 64 * (i + 1), "episodes": 10,
+                     "episode_return": -3.0 + slope * i + float(rng.normal(0, 0.3)),
+                     "arrived": 0.1, "collided": 0.2} for i in range(80)]
+            rows.insert(3, {"iteration": 3, "frames": 0, "episodes": 0})  # an iteration that ended no episode
+            (run / "metrics.jsonl").write_text("\n".join(json.dumps(r) for r in rows))
+    flat, rising = plateau(tmp_path, "flat", (0, 1)), plateau(tmp_path, "rising", (0, 1))
+    assert not flat["improving"] and rising["improving"]
+    lo, hi = flat["change_ci95"]["episode_return"]
+    assert lo < 0 < hi and hi - lo < 0.5
+    # the last 20 iterations against the 20 before: a rise of 20 x 0.05 = 1.0
+    assert rising["change"]["episode_return"] == pytest.approx(1.0, abs=0.2)
+    assert flat["change_ci95"]["arrived"] == pytest.approx([0.0, 0.0], abs=1e-12)
 
 
 def test_pettingzoo_env_with_neighbour_inputs_passes_parallel_api_test():

@@ -110,7 +110,10 @@ def curve_panels(panels: Sequence[str], curves: dict[str, list[tuple[Sequence[fl
         for t in _nice_ticks(xlo, xhi, 4):
             if xlo <= t <= xhi:
                 u, v = px(t, ylo)
-                cv2.putText(img, f"{t:g}", (u - 12, v + 16), font, 0.38, black, 1, cv2.LINE_AA)
+                label = f"{t:g}"
+                tw = cv2.getTextSize(label, font, 0.38, 1)[0][0]  # centred under its tick, kept inside the panel
+                tu = min(max(u - tw // 2, x0 + 2), x0 + W - tw - 2)
+                cv2.putText(img, label, (tu, v + 16), font, 0.38, black, 1, cv2.LINE_AA)
         cv2.putText(img, xlabel, (x0 + W // 2 - 20, H - 8), font, 0.45, black, 1, cv2.LINE_AA)
         for n, c in curves.items():
             for xs, ys in c:

@@ -134,6 +134,15 @@ def run_experiment(out: str | Path, *, predictor: str, frames: int, seeds: tuple
         a, b = rows_by_arm["ppo+feature"], rows_by_arm["ppo"]
         d, lo, hi = rate_difference(sum(r[key] for r in a), len(a), sum(r[key] for r in b), len(b))
         effect[name] = {"difference": d, "ci95": [lo, hi]}
+    # secondary: collisions among the episodes that did not time out (the policy went through the
+    # junction): a policy that learns to wait avoids collisions by never turning
+    a, b = ([r for r in rows_by_arm[arm] if r["arrived"] or r["collided"] or r["offroad"]]
+            for arm in ("ppo+feature", "ppo"))
+    if a and b:
+        d, lo, hi = rate_difference(sum(r["collided"] for r in a), len(a), sum(r["collided"] for r in b), len(b))
+        effect["collision_when_not_timed_out"] = {"difference": d, "ci95": [lo, hi], "episodes": [len(a), len(b)],
+                                                  "rates": [sum(r["collided"] for r in a) / len(a),
+                                                            sum(r["collided"] for r in b) / len(b)]}
     report = {"task": task, "frames": frames, "seeds": list(seeds), "episodes_per_policy": episodes,
               "predictor": predictor, "config": base.to_dict(), "arms": arms,
               "feature_minus_ppo": effect, "plateau": {arm: plateau(out, arm, seeds) for arm in ("ppo", "ppo+feature")},
@@ -178,6 +187,13 @@ def _write(rep: dict, results: Path) -> None:
         lines += ["", f"Feature minus no feature (pooled episodes, 95% Newcombe interval): collision rate "
                   f"{c['difference']:+.3f} [{c['ci95'][0]:+.3f}, {c['ci95'][1]:+.3f}], success rate "
                   f"{sc['difference']:+.3f} [{sc['ci95'][0]:+.3f}, {sc['ci95'][1]:+.3f}]."]
+        w = e.get("collision_when_not_timed_out")
+        if w:
+            lines += ["", f"Secondary: collision rate among the episodes that did not time out (the ego went): "
+                      f"{w['rates'][0]:.2f} of {w['episodes'][0]} with the feature, {w['rates'][1]:.2f} of "
+                      f"{w['episodes'][1]} without; difference {w['difference']:+.3f} [{w['ci95'][0]:+.3f}, "
+                      f"{w['ci95'][1]:+.3f}]. Conditioned on the outcome, so the arms' attempts are not "
+                      "matched; read it beside the rates above, not instead of them."]
     for name, pl in rep.get("plateau", {}).items():
         f = pl["fraction"]
         def rng(k: str, pl: dict = pl) -> str:

@@ -367,7 +367,7 @@ def test_experiment_trains_the_arms_and_writes_the_report(tmp_path, monkeypatch)
     md = (tmp_path / "res" / "rl.md").read_text()
     assert "| ppo+feature |" in md and "Feature minus no feature" in md and "Plateau check, ppo:" in md
     assert "95% intervals over iterations" in md and isinstance(rep["plateau"]["ppo"]["improving"], bool)
-    assert set(rep["feature_minus_ppo"]) == {"collision", "success"} and set(rep["plateau"]) == {"ppo", "ppo+feature"}
+    assert {"collision", "success"} <= set(rep["feature_minus_ppo"]) and set(rep["plateau"]) == {"ppo", "ppo+feature"}
     # a second call keeps the finished runs (no retraining) and their evaluations (not run again)
     run = tmp_path / "runs" / "ppo-s0"
     mtime = (run / "last.pt").stat().st_mtime

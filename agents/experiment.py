@@ -17,11 +17,16 @@ from typing import Any
 
 import numpy as np
 
-from .rl import RULE_BASED, RLConfig, evaluate, load_rl_checkpoint, rate_difference, summarize, train
+from .rl import RULE_BASED, RLConfig, evaluate, load_rl_checkpoint, rate_difference, summarize, timed_out, train
 
-__all__ = ["evaluate_run", "run_experiment"]
+__all__ = ["evaluate_arm", "evaluate_run", "run_dir", "run_experiment"]
 
 ARMS = ("rule-based", "ppo", "ppo+feature")
+
+
+def run_dir(out: Path, arm: str, seed: int) -> Path:
+    """The folder of one training seed of a PPO arm: ``OUT/ppo-s0``, ``OUT/ppo-feature-s0``."""
+    return Path(out) / f"{arm.replace('+', '-')}-s{seed}"
 
 
 def _train_run(cfg: RLConfig, run: Path, progress: bool) -> None:
@@ -54,6 +59,26 @@ def evaluate_run(run: str | Path, episodes: int, progress: bool = True) -> dict[
     return ev
 
 
+def evaluate_arm(out: Path, arm: str, seeds: tuple[int, ...], episodes: int, *, task: str | None = None,
+                 progress: bool = True) -> tuple[dict[str, Any], list[dict]]:
+    """Every seed's run of ``arm`` evaluated (:func:`evaluate_run`) and pooled: the summary (with a
+    ``per_seed`` list of the seeds' own summaries) and the pooled per-episode rows."""
+    rows, per_seed = [], []
+    for seed in seeds:
+        ev = evaluate_run(run_dir(out, arm, seed), episodes, progress=progress)
+        per_seed.append({k: v for k, v in ev.items() if k != "per_episode"})
+        rows += ev["per_episode"]
+    pooled = summarize(rows, policy=arm, **({"task": task} if task is not None else {}))
+    return {**{k: v for k, v in pooled.items() if k != "per_episode"}, "per_seed": per_seed}, rows
+
+
+def _difference(a: list[dict], b: list[dict], key: str) -> dict[str, Any]:
+    """The rate of ``key`` in rows ``a`` minus that in rows ``b``, with its 95% Newcombe interval."""
+    ca, cb = sum(r[key] for r in a), sum(r[key] for r in b)
+    d, lo, hi = rate_difference(ca, len(a), cb, len(b))
+    return {"difference": d, "ci95": [lo, hi], "episodes": [len(a), len(b)], "rates": [ca / len(a), cb / len(b)]}
+
+
 def _curve(run: Path, window: int = 5) -> dict[str, list[float]]:
     rows = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines() if x.strip()]
     frames = [r["frames"] for r in rows]
@@ -76,7 +101,7 @@ def plateau(out: Path, arm: str, seeds: tuple[int, ...], frac: float = 0.25) -> 
     keys = ("episode_return", "arrived", "collided")
     last, prev = [], []
     for seed in seeds:
-        path = out / f"{arm.replace('+', '-')}-s{seed}" / "metrics.jsonl"
+        path = run_dir(out, arm, seed) / "metrics.jsonl"
         rows = [r for r in (json.loads(x) for x in path.read_text().splitlines() if x.strip()) if r.get("episodes")]
         w = max(1, int(round(len(rows) * frac)))
         last += rows[len(rows) - w:]
@@ -116,33 +141,17 @@ def run_experiment(out: str | Path, *, predictor: str, frames: int, seeds: tuple
     rows_by_arm["rule-based"] = rb["per_episode"]
     curves: dict[str, list] = {}
     for arm, pred in (("ppo", "none"), ("ppo+feature", predictor)):
-        per_seed, rows, cs = [], [], []
         for seed in seeds:
-            cfg = base.replace(predictor=pred, seed=seed)
-            run = out / f"{arm.replace('+', '-')}-s{seed}"
-            _train_run(cfg, run, progress)
-            ev = evaluate_run(run, episodes, progress=progress)
-            per_seed.append({k: v for k, v in ev.items() if k != "per_episode"})
-            rows += ev["per_episode"]
-            cs.append(_curve(run))
-        pooled = summarize(rows, policy=arm, task=task)
-        arms[arm] = {**{k: v for k, v in pooled.items() if k != "per_episode"}, "per_seed": per_seed}
-        rows_by_arm[arm] = rows
-        curves[arm] = cs
-    effect = {}
-    for name, key in (("collision", "collided"), ("success", "arrived")):
-        a, b = rows_by_arm["ppo+feature"], rows_by_arm["ppo"]
-        d, lo, hi = rate_difference(sum(r[key] for r in a), len(a), sum(r[key] for r in b), len(b))
-        effect[name] = {"difference": d, "ci95": [lo, hi]}
+            _train_run(base.replace(predictor=pred, seed=seed), run_dir(out, arm, seed), progress)
+        arms[arm], rows_by_arm[arm] = evaluate_arm(out, arm, seeds, episodes, task=task, progress=progress)
+        curves[arm] = [_curve(run_dir(out, arm, seed)) for seed in seeds]
+    a, b = rows_by_arm["ppo+feature"], rows_by_arm["ppo"]
+    effect = {name: _difference(a, b, key) for name, key in (("collision", "collided"), ("success", "arrived"))}
     # secondary: collisions among the episodes that did not time out (the policy went through the
     # junction): a policy that learns to wait avoids collisions by never turning
-    a, b = ([r for r in rows_by_arm[arm] if r["arrived"] or r["collided"] or r["offroad"]]
-            for arm in ("ppo+feature", "ppo"))
-    if a and b:
-        d, lo, hi = rate_difference(sum(r["collided"] for r in a), len(a), sum(r["collided"] for r in b), len(b))
-        effect["collision_when_not_timed_out"] = {"difference": d, "ci95": [lo, hi], "episodes": [len(a), len(b)],
-                                                  "rates": [sum(r["collided"] for r in a) / len(a),
-                                                            sum(r["collided"] for r in b) / len(b)]}
+    went_a, went_b = [r for r in a if not timed_out(r)], [r for r in b if not timed_out(r)]
+    if went_a and went_b:
+        effect["collision_when_not_timed_out"] = _difference(went_a, went_b, "collided")
     report = {"task": task, "frames": frames, "seeds": list(seeds), "episodes_per_policy": episodes,
               "predictor": predictor, "config": base.to_dict(), "arms": arms,
               "feature_minus_ppo": effect, "plateau": {arm: plateau(out, arm, seeds) for arm in ("ppo", "ppo+feature")},
@@ -196,6 +205,7 @@ def _write(rep: dict, results: Path) -> None:
                       "matched; read it beside the rates above, not instead of them."]
     for name, pl in rep.get("plateau", {}).items():
         f = pl["fraction"]
+
         def rng(k: str, pl: dict = pl) -> str:
             ci = pl.get("change_ci95")
             return f" (change {pl['change'][k]:+.2f} [{ci[k][0]:+.2f}, {ci[k][1]:+.2f}])" if ci else ""

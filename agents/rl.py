@@ -552,6 +552,12 @@ def rate_difference(k1: int, n1: int, k2: int, n2: int) -> tuple[float, float, f
     return d, d - math.sqrt((p1 - l1) ** 2 + (u2 - p2) ** 2), d + math.sqrt((u1 - p1) ** 2 + (p2 - l2) ** 2)
 
 
+def timed_out(row: dict) -> bool:
+    """An evaluation episode (a row of ``evaluate(...)["per_episode"]``) that ended in none of
+    :data:`OUTCOME_KEYS`: the ego neither arrived, collided nor left the road before the limit."""
+    return not any(row[k] for k in OUTCOME_KEYS)
+
+
 def summarize(rows: list[dict], **meta) -> dict[str, Any]:
     n = len(rows)
     out: dict[str, Any] = {**meta, "episodes": n}
@@ -563,7 +569,7 @@ def summarize(rows: list[dict], **meta) -> dict[str, Any]:
         out[f"{name}_ci95"] = list(wilson(c, n))
     t = [r["time_s"] for r in rows if r["arrived"]]
     out["time_to_goal_s"] = float(np.median(t)) if t else None
-    out["timeout"] = sum(not any(r[k] for k in names) for r in rows) / n
+    out["timeout"] = sum(timed_out(r) for r in rows) / n
     out["per_episode"] = rows
     return out
 

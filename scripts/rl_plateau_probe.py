@@ -14,8 +14,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from agents.experiment import evaluate_run, plateau  # noqa: E402
-from agents.rl import load_rl_checkpoint, summarize  # noqa: E402
+from agents.experiment import evaluate_arm, plateau, run_dir  # noqa: E402
+from agents.rl import load_rl_checkpoint  # noqa: E402
 
 
 def main() -> None:
@@ -26,21 +26,17 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=100)
     args = ap.parse_args()
     seeds = tuple(int(s) for s in args.seeds.split(","))
-    rows, per_seed, frames = [], [], set()
+    frames = set()
     for s in seeds:
-        run = args.runs / f"ppo-s{s}"
+        run = run_dir(args.runs, "ppo", s)
         if not (run / "last.pt").exists():
             sys.exit(f"error: {run} holds no RL run (no last.pt)")
         frames.add(int(load_rl_checkpoint(run)["frames"]))
-        ev = evaluate_run(run, args.episodes, progress=False)
-        rows += ev["per_episode"]
-        per_seed.append({"seed": s, **{k: ev[k] for k in ("success", "collision", "timeout")}})
     if len(frames) != 1:
         sys.exit(f"error: the runs were trained for different numbers of frames: {sorted(frames)}")
-    pooled = summarize(rows, policy="ppo")
+    evaluation, _ = evaluate_arm(args.runs, "ppo", seeds, args.episodes, progress=False)
     rep = {"frames": frames.pop(), "seeds": list(seeds), "episodes_per_policy": args.episodes,
-           "evaluation": {k: v for k, v in pooled.items() if k != "per_episode"}, "per_seed": per_seed,
-           "plateau": plateau(args.runs, "ppo", seeds)}
+           "evaluation": evaluation, "plateau": plateau(args.runs, "ppo", seeds)}
     tmp = args.out.with_name(f".{args.out.name}.tmp")
     tmp.write_text(json.dumps(rep, indent=2))
     tmp.replace(args.out)

@@ -119,16 +119,24 @@ class MHAJAMConfig(ConfigBase):
     """joint (MHA-JAM), agents (MHA-A), map (MHA-M) or separate (MHA-SAM)."""
     joint_heads: bool = False
     """MHA-JAM (JAH): a fully connected layer mixes all heads' outputs for every mode."""
-    sigma_min: float = 0.05
-    """Floor of the predicted standard deviations (m)."""
+    sigma_min: float = 0.5
+    """Floor of the predicted standard deviations (m). Tuned on ``val`` with ``cls_weight`` (see
+    there): at 0.05 the winner-take-all NLL pays most of its gradient for shrinking the winning
+    mode's sigmas (the training loss runs to -9 while the means lag), and which mode wins depends on
+    those sigmas as much as on its distance to the ground truth."""
     output_scale_m: float = 10.0
     """Positions and standard deviations are predicted in units of this many metres (the decoder's
     bounded LSTM states then reach a 6 s future of 50 m with weights of order one; at 1 the means of
     a single batch barely fit in hundreds of steps while the NLL inflates the sigmas instead)."""
     rho_limit: float = 0.99
     """rho = rho_limit * tanh(.) so |rho| < 1 strictly."""
-    cls_weight: float = 1.0
-    """lambda_cl."""
+    cls_weight: float = 30.0
+    """lambda_cl (the paper: "empirically determined"). L_reg sums a per-step NLL over the horizon
+    (tens of nats early on), so at 1 the mode classifier gets a small share of the gradient and
+    the most probable modes are poor. Chosen on ``val`` (short runs, 800 steps of 32, 1,280 val
+    instances; minADE_1 / minADE_5 / minADE_10): sigma_min 0.05 and lambda_cl 1: 5.39 / 2.77 / 2.22;
+    0.5 and 1: 4.62 / 2.12 / 1.60; 0.5 and 10: 4.02 / 2.22 / 1.47; 0.5 and 30: 3.72 / 1.99 / 1.31 (MTP in the same budget:
+    3.88 / 1.84 / 1.71); 0.5 and 100 was behind 30 at every epoch it ran."""
     offroad_weight: float = 0.0
     """lambda_or (0: the off-road term is reported but not trained on)."""
     extent_m: tuple[float, float, float] = (40.0, 10.0, 25.0)

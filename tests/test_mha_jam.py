@@ -205,7 +205,8 @@ def test_regression_is_the_min_mode_nll_and_classification_its_cross_entropy():
     torch.testing.assert_close(t["regression"], nll.min(1).values.mean())
     ce = -(out["logits"].log_softmax(-1)[torch.arange(3), best]).mean()
     torch.testing.assert_close(t["classification"], ce)
-    torch.testing.assert_close(t["loss"], t["regression"] + t["classification"])  # offroad_weight 0: not added
+    # L = L_reg + lambda_cl L_cl; offroad_weight 0: L_or is reported, not added
+    torch.testing.assert_close(t["loss"], t["regression"] + m.config.cls_weight * t["classification"])
     assert t["offroad"] >= 0
 
 
@@ -232,7 +233,8 @@ def test_offroad_is_zero_on_the_road_and_grows_off_it():
     t = m.loss(out, b)
     ref = offroad_distance(out["traj"].detach().double(), d, ahead, behind, side).sum(-1).mean()
     torch.testing.assert_close(t["offroad"].double(), ref, atol=1e-5, rtol=1e-5)
-    torch.testing.assert_close(t["loss"], t["regression"] + t["classification"] + 2.0 * t["offroad"])
+    torch.testing.assert_close(t["loss"], t["regression"] + m.config.cls_weight * t["classification"]
+                               + 2.0 * t["offroad"])
 
 
 def test_offroad_reads_the_pixel_frame_row_zero_ahead():
@@ -330,7 +332,8 @@ def test_every_variant_builds_runs_and_backpropagates(name):
     assert m.name == name
     if name == "mha-jam-offroad":
         assert m.config.offroad_weight > 0
-        torch.testing.assert_close(t["loss"], t["regression"] + t["classification"] + t["offroad"])
+        torch.testing.assert_close(t["loss"], t["regression"] + m.config.cls_weight * t["classification"]
+                              + m.config.offroad_weight * t["offroad"])
 
 
 def test_variants_are_registered_and_any_L_works():

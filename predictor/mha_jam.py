@@ -135,8 +135,8 @@ class MHAJAMConfig(ConfigBase):
     (tens of nats early on), so at 1 the mode classifier gets a small share of the gradient and
     the most probable modes are poor. Chosen on ``val`` (short runs, 800 steps of 32, 1,280 val
     instances; minADE_1 / minADE_5 / minADE_10): sigma_min 0.05 and lambda_cl 1: 5.39 / 2.77 / 2.22;
-    0.5 and 1: 4.62 / 2.12 / 1.60; 0.5 and 10: 4.02 / 2.22 / 1.47; 0.5 and 30: 3.72 / 1.99 / 1.31 (MTP in the same budget:
-    3.88 / 1.84 / 1.71); 0.5 and 100 was behind 30 at every epoch it ran."""
+    0.5 and 1: 4.62 / 2.12 / 1.60; 0.5 and 10: 4.02 / 2.22 / 1.47; 0.5 and 30: 3.72 / 1.99 / 1.31
+    (MTP in the same budget: 3.88 / 1.84 / 1.71); 0.5 and 100 was behind 30 at every epoch it ran."""
     offroad_weight: float = 0.0
     """lambda_or (0: the off-road term is reported but not trained on)."""
     extent_m: tuple[float, float, float] = (40.0, 10.0, 25.0)

@@ -74,12 +74,20 @@ def offroad_distance(points: torch.Tensor, distance: torch.Tensor, ahead_m: floa
     return d.reshape(points.shape[:-1]).to(points.dtype)
 
 
-def best_mode_losses(gauss: torch.Tensor, logits: torch.Tensor, future: torch.Tensor
+def best_mode_losses(gauss: torch.Tensor, logits: torch.Tensor, future: torch.Tensor, unit_sigma: bool = False
                      ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """``gauss`` [B, L, F, 5], ``logits`` [B, L], ``future`` [B, F, 2] -> (L_reg, L_cl, best [B]):
     L_reg is the batch mean of min over modes of the NLL summed over the horizon, L_cl the cross
-    entropy of the logits against that mode (l*; ties take the lowest index)."""
-    nll = bivariate_nll(gauss, future[:, None].to(gauss.dtype)).sum(-1)  # [B, L]
+    entropy of the logits against that mode (l*; ties take the lowest index).
+
+    ``unit_sigma``: the same losses with every Gaussian's sigmas held at 1 m and rho at 0 (the
+    predicted ones ignored): the NLL is then ``ln 2pi + |y - mu|^2 / 2`` per step, a squared error,
+    and l* the mode of least summed squared error: a regression warm-up before the full NLL."""
+    y = future[:, None].to(gauss.dtype)
+    if unit_sigma:
+        nll = (_LOG_2PI + 0.5 * (y - gauss[..., :2]).square().sum(-1)).sum(-1)  # [B, L]
+    else:
+        nll = bivariate_nll(gauss, y).sum(-1)  # [B, L]
     best = nll.detach().argmin(1)
     reg = nll.gather(1, best[:, None]).mean()
     cls = F.cross_entropy(logits.to(nll.dtype), best)

@@ -139,6 +139,14 @@ class MHAJAMConfig(ConfigBase):
     (MTP in the same budget: 3.88 / 1.84 / 1.71); 0.5 and 100 was behind 30 at every epoch it ran."""
     offroad_weight: float = 0.0
     """lambda_or (0: the off-road term is reported but not trained on)."""
+    regression_warmup_steps: int = 0
+    """For the first this many training steps, L_reg and l* use unit sigmas (rho 0) instead of the
+    predicted ones (:func:`predictor.losses.best_mode_losses` ``unit_sigma``): a squared-error
+    warm-up of the means before the full NLL, as the authors' earlier CS-LSTM (Deo and Trivedi
+    2018) pretrains with MSE. Under the NLL a mean's gradient is scaled by 1/sigma^2, so while the
+    sigmas are still wide the means learn slowly. 0: the NLL from the first step. The step count is
+    a buffer of the model (``trained_steps``, only when this is > 0), so resume continues it; only
+    training-mode loss calls with gradients count, and evaluation always reports the full NLL."""
     extent_m: tuple[float, float, float] = (40.0, 10.0, 25.0)
     """(ahead, behind, side) of the raster in m, to read the distance map (must be the dataset's)."""
 
@@ -173,6 +181,7 @@ class MHAJAMConfig(ConfigBase):
         if self.rho_limit >= 1.0:
             _fail(cn, "rho_limit", "must be below 1 (|rho| < 1 strictly)")
         self._nonneg("cls_weight", "offroad_weight")
+        self._int_range("regression_warmup_steps", 0)
         e = self.extent_m
         if not (isinstance(e, (tuple, list)) and len(e) == 3 and all(
                 isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in e)
@@ -409,6 +418,8 @@ class MHAJAM(nn.Module):
         self.decoder = _Decoder(zdim, c.decoder_hidden)
         self.out = nn.Linear(c.decoder_hidden, 5)
         self.prob = nn.Sequential(nn.Linear(L * zdim, c.hidden), nn.ReLU(inplace=True), nn.Linear(c.hidden, L))
+        if c.regression_warmup_steps > 0:  # only then: checkpoints of runs without a warm-up keep their keys
+            self.register_buffer("trained_steps", torch.zeros((), dtype=torch.long))
 
     # --------------------------------------------------------------------------------------------
     def _agents(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor | None]:
@@ -498,14 +509,19 @@ class MHAJAM(nn.Module):
         """``{"loss", "regression" (L_reg), "classification" (L_cl), "offroad" (L_or)}``. L_or is the
         distance to the drivable area of every predicted mean point of every mode, summed over the
         horizon (like L_reg) and averaged over modes and samples; it needs ``batch["distance"]``
-        when ``offroad_weight > 0`` and is reported (not trained on) otherwise."""
+        when ``offroad_weight > 0`` and is reported (not trained on) otherwise. During the
+        ``regression_warmup_steps``, L_reg and L_cl take unit sigmas."""
         c = self.config
         gt = batch["future"]
         if gt.shape[1] != c.future_steps:
             raise ValueError(f"{type(self).__name__}: the data has {gt.shape[1]} future steps, the model predicts "
                              f"{c.future_steps} (set future_steps in the model config)")
         gauss = out["gauss"].float()
-        reg, cls, _ = best_mode_losses(gauss, out["logits"].float(), gt.float())
+        warm = False
+        if c.regression_warmup_steps > 0 and self.training and torch.is_grad_enabled():
+            warm = bool(self.trained_steps < c.regression_warmup_steps)
+            self.trained_steps += 1
+        reg, cls, _ = best_mode_losses(gauss, out["logits"].float(), gt.float(), unit_sigma=warm)
         terms = {"regression": reg, "classification": cls}
         total = reg + c.cls_weight * cls
         dist = batch.get("distance")

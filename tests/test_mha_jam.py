@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from predictor.losses import bivariate_nll, gaussian_params, offroad_distance
+from predictor.losses import best_mode_losses, bivariate_nll, gaussian_params, offroad_distance
 from predictor.mha_jam import (
     MHAJAM,
     VARIANTS,
@@ -419,3 +419,50 @@ def test_mha_jam_fits_one_fixed_batch():
         assert ade() < 0.35 * start
     finally:
         torch.set_num_threads(n)
+
+
+def test_unit_sigma_losses_are_the_nll_with_sigmas_one_and_rho_zero():
+    g = torch.Generator().manual_seed(3)
+    gauss = gaussian_params(torch.randn(4, 5, 6, 5, generator=g), 0.5, 0.99)
+    logits, future = torch.randn(4, 5, generator=g), torch.randn(4, 6, 2, generator=g) * 3
+    unit = torch.cat((gauss[..., :2], torch.ones_like(gauss[..., :3])), -1)
+    unit[..., 4] = 0.0
+    reg, cls, best = best_mode_losses(gauss, logits, future, unit_sigma=True)
+    ref_reg, ref_cls, ref_best = best_mode_losses(unit, logits, future)
+    torch.testing.assert_close(reg, ref_reg)
+    torch.testing.assert_close(cls, ref_cls)
+    assert torch.equal(best, ref_best)
+    # l* is the mode of least summed squared error, whatever the predicted sigmas say
+    sq = (future[:, None] - gauss[..., :2]).square().sum((-1, -2))
+    assert torch.equal(best, sq.argmin(1))
+
+
+def test_regression_warmup_counts_training_steps_then_switches_to_the_nll():
+    m = small(regression_warmup_steps=2)
+    b = batch()
+    assert int(m.trained_steps) == 0 and "trained_steps" in m.state_dict()
+    assert "trained_steps" not in small().state_dict()  # runs without a warm-up keep their checkpoint keys
+    m.eval()
+    with torch.no_grad():  # evaluation: the full NLL, and no step counted
+        out = m(b)
+        t_eval = m.loss(out, b)
+    assert int(m.trained_steps) == 0
+    nll = bivariate_nll(out["gauss"], b["future"][:, None]).sum(-1)
+    torch.testing.assert_close(t_eval["regression"], nll.min(1).values.mean())
+    m.train()
+    regs = []
+    for _ in range(3):
+        out = m(b)
+        t = m.loss(out, b)
+        t["loss"].backward()
+        g = out["gauss"].detach()
+        regs.append((t["regression"].detach(), g))
+    assert int(m.trained_steps) == 3
+    for i, (reg, g) in enumerate(regs):
+        unit = best_mode_losses(g, torch.zeros(3, 4), b["future"], unit_sigma=True)[0]
+        full = best_mode_losses(g, torch.zeros(3, 4), b["future"])[0]
+        torch.testing.assert_close(reg, unit if i < 2 else full)
+    assert not torch.isclose(regs[2][0], best_mode_losses(regs[2][1], torch.zeros(3, 4), b["future"],
+                                                          unit_sigma=True)[0])
+    with pytest.raises(ValueError, match="regression_warmup_steps"):
+        small(regression_warmup_steps=-1)

@@ -139,6 +139,11 @@ class MHAJAMConfig(ConfigBase):
     (MTP in the same budget: 3.88 / 1.84 / 1.71); 0.5 and 100 was behind 30 at every epoch it ran."""
     offroad_weight: float = 0.0
     """lambda_or (0: the off-road term is reported but not trained on)."""
+    map_coordinates: bool = False
+    """Append each map cell's centre (x, y in [-1, 1] over the interaction space) to its features,
+    as CoordConv does, so keys and values know where a cell is: the attention's weighted sum
+    otherwise keeps what the attended cells hold but not where they are (the paper adds nothing;
+    off by default)."""
     regression_warmup_steps: int = 0
     """For the first this many training steps, L_reg and l* use unit sigmas (rho 0) instead of the
     predicted ones (:func:`predictor.losses.best_mode_losses` ``unit_sigma``): a squared-error
@@ -174,8 +179,9 @@ class MHAJAMConfig(ConfigBase):
             object.__setattr__(self, n, (int(v[0]), int(v[1])))
         if self.context not in _CONTEXTS:
             _fail(cn, "context", f"{self.context!r} is not one of {', '.join(_CONTEXTS)}")
-        if not isinstance(self.joint_heads, bool):
-            _fail(cn, "joint_heads", f"must be true or false, got {self.joint_heads!r}")
+        for n in ("joint_heads", "map_coordinates"):
+            if not isinstance(getattr(self, n), bool):
+                _fail(cn, n, f"must be true or false, got {getattr(self, n)!r}")
         self._positive("sigma_min", "output_scale_m")
         self._range("rho_limit", 0.0, 1.0)
         if self.rho_limit >= 1.0:
@@ -403,8 +409,9 @@ class MHAJAM(nn.Module):
         Cm = 0
         if self.uses_map:
             self.backbone = RasterBackbone(c.backbone)
-            Cm = self.backbone.out_channels
+            Cm = self.backbone.out_channels + (2 if c.map_coordinates else 0)
         self.map_channels = Cm
+        self._coords: dict = {}  # (h, w), dtype, device -> [h w, 2] cell centres (not state)
         self._resamplers: dict = {}  # (h, w), dtype, device -> resampling matrix (not state)
         if c.context == "separate":
             self.attn_agents = GridAttention(Ch, Ch, L, d)
@@ -458,7 +465,17 @@ class MHAJAM(nn.Module):
         U = self._resamplers.get((hw, f.dtype, f.device))
         if U is None and hw != c.grid:
             U = self._resamplers[(hw, f.dtype, f.device)] = resampling_matrix(hw, c.grid, f.dtype, f.device)
-        return f.permute(0, 2, 3, 1).reshape(f.shape[0], -1, f.shape[1]), U
+        cells = f.permute(0, 2, 3, 1).reshape(f.shape[0], -1, f.shape[1])
+        if c.map_coordinates:
+            xy = self._coords.get((hw, f.dtype, f.device))
+            if xy is None:
+                h, w = hw
+                ys = torch.linspace(1 - 1 / h, -1 + 1 / h, h, dtype=f.dtype, device=f.device)  # row 0: ahead
+                xs = torch.linspace(-1 + 1 / w, 1 - 1 / w, w, dtype=f.dtype, device=f.device)  # col 0: left
+                xy = self._coords[(hw, f.dtype, f.device)] = torch.stack(
+                    (xs[None].expand(h, w), ys[:, None].expand(h, w)), -1).reshape(h * w, 2)
+            cells = torch.cat((cells, xy[None].expand(cells.shape[0], -1, -1)), -1)
+        return cells, U
 
     def forward(self, batch: dict[str, torch.Tensor], top: int | None = None) -> dict[str, torch.Tensor]:
         """All L modes; with ``top=m``, only the m most probable, most probable first, and only those

@@ -466,3 +466,22 @@ def test_regression_warmup_counts_training_steps_then_switches_to_the_nll():
                                                           unit_sigma=True)[0])
     with pytest.raises(ValueError, match="regression_warmup_steps"):
         small(regression_warmup_steps=-1)
+
+
+def test_map_coordinates_append_each_cells_centre_to_the_map_features():
+    for name in ("mha-jam", "mha-sam", "mha-m"):
+        m = small(name, map_coordinates=True).eval()
+        b = batch()
+        with torch.no_grad():
+            cells, _ = m._map(b)
+            out = m(b)
+        check_out(out, 3)
+        assert m.map_channels == m.backbone.out_channels + 2 and cells.shape[-1] == m.map_channels
+        h, w = m.backbone(b["raster"]).shape[-2:]
+        xy = cells[0, :, -2:].reshape(h, w, 2)
+        # x grows to the right along a row, y falls down the rows (row 0 is ahead), centres inside (-1, 1)
+        assert torch.all(xy[:, 1:, 0] > xy[:, :-1, 0]) and torch.all(xy[1:, :, 1] < xy[:-1, :, 1])
+        torch.testing.assert_close(xy[..., 0].mean(), torch.tensor(0.0), atol=1e-6, rtol=0)
+        assert xy.abs().max() < 1 and torch.equal(cells[1, :, -2:], cells[0, :, -2:])
+    with pytest.raises(ValueError, match="map_coordinates"):
+        small(map_coordinates=1)

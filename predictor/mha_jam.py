@@ -143,7 +143,8 @@ class MHAJAMConfig(ConfigBase):
     """Append each map cell's centre (x, y in [-1, 1] over the interaction space) to its features,
     as CoordConv does, so keys and values know where a cell is: the attention's weighted sum
     otherwise keeps what the attended cells hold but not where they are (the paper adds nothing;
-    off by default)."""
+    off by default). In the short ``val`` runs of ``cls_weight`` it did not help: minADE_1 / 5 / 10
+    3.95 / 2.30 / 1.56 against 3.72 / 1.99 / 1.31 without."""
     regression_warmup_steps: int = 0
     """For the first this many training steps, L_reg and l* use unit sigmas (rho 0) instead of the
     predicted ones (:func:`predictor.losses.best_mode_losses` ``unit_sigma``): a squared-error
@@ -151,7 +152,9 @@ class MHAJAMConfig(ConfigBase):
     2018) pretrains with MSE. Under the NLL a mean's gradient is scaled by 1/sigma^2, so while the
     sigmas are still wide the means learn slowly. 0: the NLL from the first step. The step count is
     a buffer of the model (``trained_steps``, only when this is > 0), so resume continues it; only
-    training-mode loss calls with gradients count, and evaluation always reports the full NLL."""
+    training-mode loss calls with gradients count, and evaluation always reports the full NLL.
+    In the short ``val`` runs of ``cls_weight`` a warm-up of 200 of the 800 steps made no
+    difference: minADE_1 / 5 / 10 3.97 / 1.95 / 1.28 against 3.72 / 1.99 / 1.31 without."""
     extent_m: tuple[float, float, float] = (40.0, 10.0, 25.0)
     """(ahead, behind, side) of the raster in m, to read the distance map (must be the dataset's)."""
 

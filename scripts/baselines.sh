@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Reproduce results/nuscenes: MHA-JAM and the paper's baselines on the nuscenes preset (32,186 / 8,560 / 9,041
 # instances), Table I on test and on test_unseen (layouts never seen in training).
-# About 3 hours on 2 idle CPU cores (MHA-JAM alone ~1 hour); pass a device to use a GPU: bash scripts/baselines.sh cuda
+# About 4 hours on 2 idle CPU cores (MHA-JAM and MHA-JAM (off-road) ~1 hour each);
+# pass a device to use a GPU: bash scripts/baselines.sh cuda
 set -euo pipefail
 cd "$(dirname "$0")/.."
 DEVICE=${1:-cpu}
@@ -11,14 +12,14 @@ EPOCHS=${EPOCHS:-8}
 OUT=${OUT:-results/nuscenes}
 bash scripts/setup.sh
 .venv/bin/jam generate --preset nuscenes --out "$DATA"          # resumes; a finished dataset is kept
-for m in mha-jam mtp multipath covernet; do
+for m in mha-jam mha-jam-offroad mtp multipath covernet; do
   if [ ! -f "$RUNS/$m/best.pt" ]; then
     .venv/bin/jam train --data "$DATA" --model "$m" --set epochs="$EPOCHS" --out "$RUNS/$m" --device "$DEVICE"
   fi
 done
-.venv/bin/jam evaluate --data "$DATA" --split test --models cv,oracle,mha-jam,mtp,multipath,covernet --runs "$RUNS" \
-  --device "$DEVICE" --out "$OUT"
-.venv/bin/jam evaluate --data "$DATA" --split test_unseen --models cv,oracle,mha-jam,mtp,multipath,covernet \
+.venv/bin/jam evaluate --data "$DATA" --split test --models cv,oracle,mha-jam,mha-jam-offroad,mtp,multipath,covernet \
+  --runs "$RUNS" --device "$DEVICE" --out "$OUT"
+.venv/bin/jam evaluate --data "$DATA" --split test_unseen --models cv,oracle,mha-jam,mha-jam-offroad,mtp,multipath,covernet \
   --runs "$RUNS" --device "$DEVICE" --out "$OUT/test_unseen"
-for m in mha-jam mtp multipath covernet; do cp "$RUNS/$m/metrics.jsonl" "$OUT/train_$m.jsonl"; done
+for m in mha-jam mha-jam-offroad mtp multipath covernet; do cp "$RUNS/$m/metrics.jsonl" "$OUT/train_$m.jsonl"; done
 .venv/bin/jam visualize --run "$RUNS/mha-jam" --data "$DATA" --out "$OUT/attention" --max-instances 2000

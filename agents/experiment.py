@@ -17,6 +17,8 @@ from typing import Any
 
 import numpy as np
 
+from training.datagen import _atomic_write_bytes
+
 from .rl import RULE_BASED, RLConfig, evaluate, load_rl_checkpoint, rate_difference, summarize, timed_out, train
 
 __all__ = ["evaluate_arm", "evaluate_run", "run_dir", "run_experiment"]
@@ -53,9 +55,8 @@ def evaluate_run(run: str | Path, episodes: int, progress: bool = True) -> dict[
         if cached.get("checkpoint_sha256") == digest and cached.get("episodes") == episodes:
             return cached["evaluation"]
     ev = evaluate(run, episodes, progress=progress)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps({"checkpoint_sha256": digest, "episodes": episodes, "evaluation": ev}))
-    tmp.replace(path)
+    cache = {"checkpoint_sha256": digest, "episodes": episodes, "evaluation": ev}
+    _atomic_write_bytes(path, json.dumps(cache).encode())
     return ev
 
 
@@ -79,8 +80,13 @@ def _difference(a: list[dict], b: list[dict], key: str) -> dict[str, Any]:
     return {"difference": d, "ci95": [lo, hi], "episodes": [len(a), len(b)], "rates": [ca / len(a), cb / len(b)]}
 
 
+def _metrics(run: Path) -> list[dict]:
+    """The rows of a run's ``metrics.jsonl`` (one per training iteration)."""
+    return [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines() if x.strip()]
+
+
 def _curve(run: Path, window: int = 5) -> dict[str, list[float]]:
-    rows = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines() if x.strip()]
+    rows = _metrics(run)
     frames = [r["frames"] for r in rows]
     out = {"frames": frames}
     for k in ("arrived", "collided"):
@@ -101,8 +107,7 @@ def plateau(out: Path, arm: str, seeds: tuple[int, ...], frac: float = 0.25) -> 
     keys = ("episode_return", "arrived", "collided")
     last, prev = [], []
     for seed in seeds:
-        path = run_dir(out, arm, seed) / "metrics.jsonl"
-        rows = [r for r in (json.loads(x) for x in path.read_text().splitlines() if x.strip()) if r.get("episodes")]
+        rows = [r for r in _metrics(run_dir(out, arm, seed)) if r.get("episodes")]
         w = max(1, int(round(len(rows) * frac)))
         last += rows[len(rows) - w:]
         prev += rows[max(0, len(rows) - 2 * w): len(rows) - w]
@@ -170,9 +175,7 @@ def _write(rep: dict, results: Path) -> None:
     from training.media import write_png
     from training.plots import curve_panels
 
-    tmp = results / ".rl.json.tmp"
-    tmp.write_text(json.dumps(rep, indent=2))
-    tmp.replace(results / "rl.json")
+    _atomic_write_bytes(results / "rl.json", json.dumps(rep, indent=2).encode())
     lines = [f"# RL: does the predictor feature help? ({rep['task']})", "",
              f"PPO ego policies trained for {rep['frames']:,} env frames each, {len(rep['seeds'])} training seeds per "
              f"arm; every policy evaluated on the same {rep['episodes_per_policy']} evaluation seeds (PPO arms: "
@@ -220,9 +223,7 @@ def _write(rep: dict, results: Path) -> None:
                   f"-> {pl['last']['arrived']:.2f}{rng('arrived')}, collision {pl['before']['collided']:.2f} -> "
                   f"{pl['last']['collided']:.2f}{rng('collided')}.{verdict}"]
     lines += ["", "![learning curves](rl_curves.png)", ""]
-    tmp = results / ".rl.md.tmp"
-    tmp.write_text("\n".join(lines))
-    tmp.replace(results / "rl.md")
+    _atomic_write_bytes(results / "rl.md", "\n".join(lines).encode())
     curves = {arm: [(c["frames"], [c["arrived"], c["collided"]]) for c in rep["curves"].get(arm, [])]
               for arm in ("ppo", "ppo+feature")}
     rb = rep["arms"]["rule-based"]

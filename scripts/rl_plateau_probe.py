@@ -16,6 +16,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from agents.experiment import evaluate_arm, plateau, run_dir  # noqa: E402
 from agents.rl import load_rl_checkpoint  # noqa: E402
+from training.datagen import _atomic_write_bytes  # noqa: E402
 
 
 def main() -> None:
@@ -37,9 +38,7 @@ def main() -> None:
     evaluation, _ = evaluate_arm(args.runs, "ppo", seeds, args.episodes, progress=False)
     rep = {"frames": frames.pop(), "seeds": list(seeds), "episodes_per_policy": args.episodes,
            "evaluation": evaluation, "plateau": plateau(args.runs, "ppo", seeds)}
-    tmp = args.out.with_name(f".{args.out.name}.tmp")
-    tmp.write_text(json.dumps(rep, indent=2))
-    tmp.replace(args.out)
+    _atomic_write_bytes(args.out, json.dumps(rep, indent=2).encode())
     e, p = rep["evaluation"], rep["plateau"]
     print(f"ppo at {rep['frames']:,} frames: success {e['success']:.2f} {e['success_ci95']}, collision "
           f"{e['collision']:.2f} {e['collision_ci95']}; return change over the last quarter "

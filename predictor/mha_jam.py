@@ -83,6 +83,7 @@ __all__ = ["MHAJAMConfig", "MHAAConfig", "MHAMConfig", "MHASAMConfig", "MHAJAHCo
            "social_tensor", "resample_to_grid", "resampling_matrix"]
 
 _CONTEXTS = ("joint", "agents", "map", "separate")
+_DECODERS = ("lstm", "mlp")
 
 #: model-config overrides that give the paper's setup (use with a 0.1 m/px dataset raster:
 #: ``TrainConfig.raster = {"meters_per_pixel": 0.1}``)
@@ -105,8 +106,17 @@ class MHAJAMConfig(ConfigBase):
     """State embedding size (paper: 32)."""
     encoder_hidden: int = 64
     """Trajectory encoder LSTM units (paper: 64)."""
+    decoder: str = "lstm"
+    """``lstm``: the paper's decoder, one LSTM shared by all modes with z_l as its input at every
+    step, and a fully connected layer per step. ``mlp``: not the paper's; one shared two-layer
+    perceptron (``decoder_hidden`` ReLU units) maps z_l to all future steps at once, as MTP's head
+    does. In the short ``val`` runs of ``cls_weight`` (800 steps of 32) the paper's decoder learns
+    slowly and its modes stay close: minADE_1 / 5 / 10 3.72 / 1.99 / 1.31, and the 16 modes of the
+    8-epoch run are 4.2 m apart on average against MTP's 8.8; with ``mlp`` (256 units) 3.42 / 1.42 /
+    1.25, 7.7 m apart, at 1.3x the training speed. A forget-gate bias of 1 in the LSTM and
+    predicting per-step offsets (summed) did not close the gap."""
     decoder_hidden: int = 128
-    """Decoder LSTM units (paper: 128)."""
+    """Decoder LSTM units (paper: 128), or the width of the ``mlp`` decoder's hidden layer."""
     hidden: int = 256
     """Width of the first of the two fully connected layers of the mode probabilities."""
     future_steps: int = 12
@@ -155,6 +165,14 @@ class MHAJAMConfig(ConfigBase):
     training-mode loss calls with gradients count, and evaluation always reports the full NLL.
     In the short ``val`` runs of ``cls_weight`` a warm-up of 200 of the 800 steps made no
     difference: minADE_1 / 5 / 10 3.97 / 1.95 / 1.28 against 3.72 / 1.99 / 1.31 without."""
+    query_init_std: float | None = None
+    """Initialise the attention's query layer theta_l with normal weights of this standard deviation
+    (None: PyTorch's default, uniform with bound 1/sqrt(64)). The paper gives no initialisation.
+    With the default, the target's LSTM state (norm ~1 over 64 units) gives queries of ~0.07 per
+    unit, and the attention logits start with a standard deviation of ~0.03 across the cells
+    (measured in train mode on ``val``): every head attends uniformly and the 16 modes start ~0.5 m
+    apart, a saddle of the bilinear query-key form that the training leaves slowly (after 8 epochs
+    the attention's entropy is still 6.25 nats against 6.66 for uniform)."""
     extent_m: tuple[float, float, float] = (40.0, 10.0, 25.0)
     """(ahead, behind, side) of the raster in m, to read the distance map (must be the dataset's)."""
 
@@ -180,6 +198,8 @@ class MHAJAMConfig(ConfigBase):
             if not ok:
                 _fail(cn, n, f"must be two positive integers, got {v!r}")
             object.__setattr__(self, n, (int(v[0]), int(v[1])))
+        if self.decoder not in _DECODERS:
+            _fail(cn, "decoder", f"{self.decoder!r} is not one of {', '.join(_DECODERS)}")
         if self.context not in _CONTEXTS:
             _fail(cn, "context", f"{self.context!r} is not one of {', '.join(_CONTEXTS)}")
         for n in ("joint_heads", "map_coordinates"):
@@ -191,6 +211,8 @@ class MHAJAMConfig(ConfigBase):
             _fail(cn, "rho_limit", "must be below 1 (|rho| < 1 strictly)")
         self._nonneg("cls_weight", "offroad_weight")
         self._int_range("regression_warmup_steps", 0)
+        if self.query_init_std is not None:
+            self._positive("query_init_std")
         e = self.extent_m
         if not (isinstance(e, (tuple, list)) and len(e) == 3 and all(
                 isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in e)
@@ -423,10 +445,17 @@ class MHAJAM(nn.Module):
         else:
             self.attn = GridAttention(Ch, (Ch if self.uses_agents else 0) + Cm, L, d)
             ctx = d
+        if c.query_init_std is not None:
+            for a in (self.attn_agents, self.attn_map) if c.context == "separate" else (self.attn,):
+                nn.init.normal_(a.query.weight, std=c.query_init_std)
         self.mix = nn.Linear(L * ctx, L * ctx) if c.joint_heads else None
         zdim = Ch + ctx
-        self.decoder = _Decoder(zdim, c.decoder_hidden)
-        self.out = nn.Linear(c.decoder_hidden, 5)
+        if c.decoder == "lstm":
+            self.decoder = _Decoder(zdim, c.decoder_hidden)
+            self.out = nn.Linear(c.decoder_hidden, 5)
+        else:
+            self.decoder = nn.Sequential(nn.Linear(zdim, c.decoder_hidden), nn.ReLU(inplace=True),
+                                         nn.Linear(c.decoder_hidden, c.future_steps * 5))
         self.prob = nn.Sequential(nn.Linear(L * zdim, c.hidden), nn.ReLU(inplace=True), nn.Linear(c.hidden, L))
         if c.regression_warmup_steps > 0:  # only then: checkpoints of runs without a warm-up keep their keys
             self.register_buffer("trained_steps", torch.zeros((), dtype=torch.long))
@@ -519,8 +548,11 @@ class MHAJAM(nn.Module):
             for k in [k for k in out if k.startswith("attention")]:
                 out[k] = out[k].gather(1, idx[..., None, None].expand(-1, -1, M, N))
             L = int(top)
-        hdec = self.decoder(z.reshape(B * L, -1), c.future_steps)  # [B L, F, H]
-        gauss = gaussian_params(self.out(hdec), c.sigma_min, c.rho_limit,
+        if c.decoder == "lstm":
+            raw = self.out(self.decoder(z.reshape(B * L, -1), c.future_steps))  # [B L, F, 5]
+        else:
+            raw = self.decoder(z.reshape(B * L, -1))
+        gauss = gaussian_params(raw, c.sigma_min, c.rho_limit,
                                 scale=c.output_scale_m).view(B, L, c.future_steps, 5)
         out.update({"traj": gauss[..., :2], "logits": logits, "probs": probs, "gauss": gauss, "attention": alpha})
         return out

@@ -485,3 +485,25 @@ def test_map_coordinates_append_each_cells_centre_to_the_map_features():
         assert xy.abs().max() < 1 and torch.equal(cells[1, :, -2:], cells[0, :, -2:])
     with pytest.raises(ValueError, match="map_coordinates"):
         small(map_coordinates=1)
+
+
+def test_query_init_std_sets_every_query_layer_and_sharpens_the_initial_attention():
+    b = batch()
+    spread = {}
+    for std in (None, 3.0):
+        for name in ("mha-jam", "mha-sam"):
+            m = small(name, query_init_std=std)
+            layers = [m.attn_agents, m.attn_map] if name == "mha-sam" else [m.attn]
+            for a in layers:
+                w = a.query.weight
+                if std is None:  # PyTorch's default: uniform within 1/sqrt(fan_in)
+                    assert w.abs().max() <= w.shape[1] ** -0.5
+                else:
+                    assert abs(float(w.std()) - std) < 0.1 * std
+        with torch.no_grad():
+            a = small(query_init_std=std).train()(b)["attention"].flatten(2)
+        spread[std] = float(a.log().std(-1).mean())  # spread of the attention logits over the cells
+    assert spread[3.0] > 5 * spread[None]
+    for bad in (0.0, -1.0, float("nan"), True):
+        with pytest.raises(ValueError, match="query_init_std"):
+            small(query_init_std=bad)

@@ -551,7 +551,7 @@ class MHAJAM(nn.Module):
         if c.decoder == "lstm":
             raw = self.out(self.decoder(z.reshape(B * L, -1), c.future_steps))  # [B L, F, 5]
         else:
-            raw = self.decoder(z.reshape(B * L, -1))
+            raw = self.decoder(z.reshape(B * L, -1)).view(B * L, c.future_steps, 5)
         gauss = gaussian_params(raw, c.sigma_min, c.rho_limit,
                                 scale=c.output_scale_m).view(B, L, c.future_steps, 5)
         out.update({"traj": gauss[..., :2], "logits": logits, "probs": probs, "gauss": gauss, "attention": alpha})

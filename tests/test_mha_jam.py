@@ -507,3 +507,33 @@ def test_query_init_std_sets_every_query_layer_and_sharpens_the_initial_attentio
     for bad in (0.0, -1.0, float("nan"), True):
         with pytest.raises(ValueError, match="query_init_std"):
             small(query_init_std=bad)
+
+
+def test_mlp_decoder_gives_every_mode_and_step_its_own_gaussian_and_trains():
+    b = batch()
+    for name in ("mha-jam", "mha-sam", "mha-a"):
+        m = small(name, decoder="mlp")
+        assert isinstance(m.decoder, torch.nn.Sequential) and not hasattr(m, "out")
+        out = m(b)
+        check_out(out, 3)
+        g = out["gauss"]
+        assert torch.all(g[..., 2:4] >= m.config.sigma_min) and torch.all(g[..., 4].abs() < 1)
+        # the steps of one mode are separate outputs (not one value broadcast over the horizon)
+        assert not torch.allclose(g[:, :, 0], g[:, :, -1])
+        m.eval()
+        with torch.no_grad():  # top-m decodes only the m most probable modes, exactly
+            full, top = m(b), m(b, top=2)
+        idx = full["logits"].topk(2, -1).indices
+        torch.testing.assert_close(top["gauss"], full["gauss"].gather(1, idx[..., None, None].expand(-1, -1, 6, 5)))
+    m = small(decoder="mlp")
+    opt = torch.optim.Adam(m.parameters(), 1e-2)
+    losses = []
+    for _ in range(2):
+        t = m.loss(m(b), b)
+        opt.zero_grad()
+        t["loss"].backward()
+        opt.step()
+        losses.append(float(t["loss"]))
+    assert losses[1] < losses[0]
+    with pytest.raises(ValueError, match="decoder"):
+        small(decoder="gru")

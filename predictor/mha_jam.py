@@ -43,6 +43,8 @@ cells, L modes, F future steps):
 5. **Decoder**: one 128-unit LSTM shared by all modes, run once over B x L rows (no loop over modes)
    with input z_l at every step (the fused ``nn.LSTM``); a fully connected
    layer gives per step (mu_x, mu_y, sigma_x, sigma_y, rho) (:func:`predictor.losses.gaussian_params`).
+   ``decoder="mlp"`` (not the paper's) replaces it with one shared two-layer perceptron from z_l to
+   all steps' parameters at once (see :attr:`MHAJAMConfig.decoder` for why).
 6. **Mode probabilities**: the L contexts z_l concatenated -> FC (``hidden``) -> ReLU -> FC (L) ->
    softmax.
 
@@ -110,11 +112,12 @@ class MHAJAMConfig(ConfigBase):
     """``lstm``: the paper's decoder, one LSTM shared by all modes with z_l as its input at every
     step, and a fully connected layer per step. ``mlp``: not the paper's; one shared two-layer
     perceptron (``decoder_hidden`` ReLU units) maps z_l to all future steps at once, as MTP's head
-    does. In the short ``val`` runs of ``cls_weight`` (800 steps of 32) the paper's decoder learns
-    slowly and its modes stay close: minADE_1 / 5 / 10 3.72 / 1.99 / 1.31, and the 16 modes of the
-    8-epoch run are 4.2 m apart on average against MTP's 8.8; with ``mlp`` (256 units) 3.42 / 1.42 /
-    1.25, 7.7 m apart, at 1.3x the training speed. A forget-gate bias of 1 in the LSTM and
-    predicting per-step offsets (summed) did not close the gap."""
+    does. The paper's decoder learns slowly here: in the short ``val`` runs of ``cls_weight`` (800
+    steps of 32; minADE_1 / 5 / 10) it gives 3.72 / 1.99 / 1.31, ``mlp`` (256 units) 3.42 / 1.42 /
+    1.25 at 1.3x the training speed; a forget-gate bias of 1 in the LSTM and per-step offsets
+    summed into positions did not close the gap. Trained 8 epochs on the ``nuscenes`` preset, best
+    validation minADE_5 1.273 (``lstm``) against 0.982 (``mlp``); MTP's is 0.935
+    (``results/nuscenes``)."""
     decoder_hidden: int = 128
     """Decoder LSTM units (paper: 128), or the width of the ``mlp`` decoder's hidden layer."""
     hidden: int = 256

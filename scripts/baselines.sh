@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Reproduce results/nuscenes: MHA-JAM and the paper's baselines on the nuscenes preset (32,186 / 8,560 / 9,041
 # instances), Table I on test and on test_unseen (layouts never seen in training).
-# About 4 hours on 2 idle CPU cores (MHA-JAM and MHA-JAM (off-road) ~1 hour each);
+# About 5 hours on 2 idle CPU cores (each MHA-JAM ~1 hour, ~45 min with the mlp decoder);
 # pass a device to use a GPU: bash scripts/baselines.sh cuda
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -17,9 +17,17 @@ for m in mha-jam mha-jam-offroad mtp multipath covernet; do
     .venv/bin/jam train --data "$DATA" --model "$m" --set epochs="$EPOCHS" --out "$RUNS/$m" --device "$DEVICE"
   fi
 done
-.venv/bin/jam evaluate --data "$DATA" --split test --models cv,oracle,mha-jam,mha-jam-offroad,mtp,multipath,covernet \
+# MHA-JAM and MHA-JAM (off-road) with the mlp decoder instead of the paper's LSTM (model.decoder)
+for m in mha-jam mha-jam-offroad; do
+  if [ ! -f "$RUNS/$m-mlp/best.pt" ]; then
+    .venv/bin/jam train --data "$DATA" --model "$m" --set epochs="$EPOCHS" --set model.decoder=mlp \
+      --set model.decoder_hidden=256 --out "$RUNS/$m-mlp" --device "$DEVICE"
+  fi
+done
+MODELS=cv,oracle,mha-jam,mha-jam-offroad,mha-jam-mlp,mha-jam-offroad-mlp,mtp,multipath,covernet
+.venv/bin/jam evaluate --data "$DATA" --split test --models "$MODELS" \
   --runs "$RUNS" --device "$DEVICE" --out "$OUT"
-.venv/bin/jam evaluate --data "$DATA" --split test_unseen --models cv,oracle,mha-jam,mha-jam-offroad,mtp,multipath,covernet \
+.venv/bin/jam evaluate --data "$DATA" --split test_unseen --models "$MODELS" \
   --runs "$RUNS" --device "$DEVICE" --out "$OUT/test_unseen"
-for m in mha-jam mha-jam-offroad mtp multipath covernet; do cp "$RUNS/$m/metrics.jsonl" "$OUT/train_$m.jsonl"; done
+for m in mha-jam mha-jam-offroad mha-jam-mlp mha-jam-offroad-mlp mtp multipath covernet; do cp "$RUNS/$m/metrics.jsonl" "$OUT/train_$m.jsonl"; done
 .venv/bin/jam visualize --run "$RUNS/mha-jam" --data "$DATA" --out "$OUT/attention" --max-instances 2000

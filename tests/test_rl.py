@@ -334,6 +334,18 @@ def test_multi_process_collection_trains(tmp_path):
 def test_ray_collection_on_a_local_ray_instance(tmp_path, monkeypatch):
     ray = pytest.importorskip("ray")
     monkeypatch.delenv("RAY_ADDRESS", raising=False)
+    # torchrl's weight-sync handshake with the remote collector waits 60 s (a private constant of
+    # torchrl.weight_update._ray); on 2 loaded cores the actor, still busy collecting, answered later
+    # than that once (DistStoreError). Give it 5 minutes, as the collection itself would.
+    import datetime
+    import importlib
+
+    try:
+        ray_sync = importlib.import_module("torchrl.weight_update._ray")
+    except ImportError:  # another torchrl version, another handshake
+        ray_sync = None
+    if hasattr(ray_sync, "_DIST_TIMEOUT"):
+        monkeypatch.setattr(ray_sync, "_DIST_TIMEOUT", datetime.timedelta(seconds=300))
     cfg = RLConfig(**{**TINY, "frames": 64, "envs_per_collector": 2, "collectors": 1, "backend": "ray"})
     try:
         last = train(cfg, tmp_path / "ray", progress=False)

@@ -175,7 +175,9 @@ class MHAJAMConfig(ConfigBase):
     unit, and the attention logits start with a standard deviation of ~0.03 across the cells
     (measured in train mode on ``val``): every head attends uniformly and the 16 modes start ~0.5 m
     apart, a saddle of the bilinear query-key form that the training leaves slowly (after 8 epochs
-    the attention's entropy is still 6.25 nats against 6.66 for uniform)."""
+    the attention's entropy is still 6.25 nats against 6.66 for uniform). Sharper from the start
+    did not help: 2.0 (entropy 6.45 at initialisation) gave minADE_1 / 5 / 10 3.77 / 2.07 / 1.50 in
+    the short ``val`` runs of ``cls_weight``, against 3.72 / 1.99 / 1.31 with the default."""
     extent_m: tuple[float, float, float] = (40.0, 10.0, 25.0)
     """(ahead, behind, side) of the raster in m, to read the distance map (must be the dataset's)."""
 

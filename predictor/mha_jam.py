@@ -149,7 +149,9 @@ class MHAJAMConfig(ConfigBase):
     the most probable modes are poor. Chosen on ``val`` (short runs, 800 steps of 32, 1,280 val
     instances; minADE_1 / minADE_5 / minADE_10): sigma_min 0.05 and lambda_cl 1: 5.39 / 2.77 / 2.22;
     0.5 and 1: 4.62 / 2.12 / 1.60; 0.5 and 10: 4.02 / 2.22 / 1.47; 0.5 and 30: 3.72 / 1.99 / 1.31
-    (MTP in the same budget: 3.88 / 1.84 / 1.71); 0.5 and 100 was behind 30 at every epoch it ran."""
+    (MTP in the same budget: 3.88 / 1.84 / 1.71); 0.5 and 100 was behind 30 at every epoch it ran.
+    With ``decoder="mlp"`` (256 units): 10: 3.59 / 1.44 / 1.30; 30: 3.42 / 1.42 / 1.25; 100: 3.34 /
+    1.55 / 1.41."""
     offroad_weight: float = 0.0
     """lambda_or (0: the off-road term is reported but not trained on)."""
     map_coordinates: bool = False

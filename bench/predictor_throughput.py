@@ -9,7 +9,8 @@ backward, gradient clipping, Adam step; inference = ``model(batch)`` of 16 targe
 under ``no_grad``. Each figure is the median of ``--blocks`` blocks of ``--steps`` steps after a
 warm-up, on ``--threads`` threads.
 
-* default: MHA-JAM (light CNN, 100x100 raster at 0.5 m/px, 28x28 grid, L = 16) vs MTP (same CNN).
+* default: MHA-JAM (light CNN, 100x100 raster at 0.5 m/px, 28x28 grid, L = 16) vs MTP (same CNN);
+  also MHA-JAM with ``model.decoder=mlp`` (``mlp_*`` keys), the non-paper decoder.
 * paper: MHA-JAM's paper config (500x500 raster at 0.1 m/px, resized to 224x224, ResNet-50 cut
   after conv3_x: 28x28x512) vs MTP on the same trunk fed 224x224 directly (MTP has no resize; the
   resize is MHA-JAM's cost, counted in its figure).
@@ -116,10 +117,16 @@ def main() -> None:
     res["mtp_train_samples_per_second"] = train_rate("mtp", {}, b32, args.blocks, args.steps, bf16)
     res["infer_ms_16_targets"] = infer_ms("mha-jam", {}, b16, args.blocks, 3 * args.steps, bf16)
     res["mtp_infer_ms_16_targets"] = infer_ms("mtp", {}, b16, args.blocks, 3 * args.steps, bf16)
+    mlp = {"decoder": "mlp", "decoder_hidden": 256}  # the non-paper decoder of results/nuscenes' mlp rows
+    res["mlp_train_samples_per_second"] = train_rate("mha-jam", mlp, b32, args.blocks, args.steps, bf16)
+    res["mlp_infer_ms_16_targets"] = infer_ms("mha-jam", mlp, b16, args.blocks, 3 * args.steps, bf16)
     tr, it = res["train_samples_per_second"], res["infer_ms_16_targets"]
     mtr, mit = res["mtp_train_samples_per_second"], res["mtp_infer_ms_16_targets"]
     print(f"  train: MHA-JAM {tr:.1f} samples/s, MTP {mtr:.1f} -> ratio {tr / mtr:.2f} (target >= 0.8)")
     print(f"  infer 16 targets: MHA-JAM {it:.1f} ms, MTP {mit:.1f} ms -> ratio {it / mit:.2f} (target <= 1.5)")
+    mtr_, mit_ = res["mlp_train_samples_per_second"], res["mlp_infer_ms_16_targets"]
+    print(f"  mlp decoder: train {mtr_:.1f} samples/s ({mtr_ / mtr:.2f}x MTP), "
+          f"infer {mit_:.1f} ms ({mit_ / mit:.2f}x MTP)")
     if args.no_paper:
         res["paper_train_samples_per_second"] = res["mtp_paper_train_samples_per_second"] = None
     else:

@@ -17,7 +17,7 @@ import math
 import torch
 import torch.nn.functional as F
 
-__all__ = ["gaussian_params", "bivariate_nll", "offroad_distance", "best_mode_losses"]
+__all__ = ["gaussian_params", "bivariate_nll", "offroad_distance", "best_mode_losses", "BEST_MODES"]
 
 _LOG_2PI = math.log(2.0 * math.pi)
 
@@ -74,11 +74,19 @@ def offroad_distance(points: torch.Tensor, distance: torch.Tensor, ahead_m: floa
     return d.reshape(points.shape[:-1]).to(points.dtype)
 
 
-def best_mode_losses(gauss: torch.Tensor, logits: torch.Tensor, future: torch.Tensor, unit_sigma: bool = False
-                     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+BEST_MODES = ("nll", "ade")
+
+
+def best_mode_losses(gauss: torch.Tensor, logits: torch.Tensor, future: torch.Tensor, unit_sigma: bool = False,
+                     select: str = "nll") -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """``gauss`` [B, L, F, 5], ``logits`` [B, L], ``future`` [B, F, 2] -> (L_reg, L_cl, best [B]):
-    L_reg is the batch mean of min over modes of the NLL summed over the horizon, L_cl the cross
-    entropy of the logits against that mode (l*; ties take the lowest index).
+    L_reg is the batch mean of the NLL summed over the horizon of the mode l*, L_cl the cross
+    entropy of the logits against l* (ties take the lowest index).
+
+    ``select``: how l* is chosen. ``nll`` (the paper): the mode of least summed NLL, so L_reg is
+    the min over modes. ``ade`` (MTP's choice, not the paper's): the mode whose means are closest
+    to the ground truth on average (the ADE the metrics rank by), so the classifier learns which
+    mode is nearest rather than which one's sigmas fit best.
 
     ``unit_sigma``: the same losses with every Gaussian's sigmas held at 1 m and rho at 0 (the
     predicted ones ignored): the NLL is then ``ln 2pi + |y - mu|^2 / 2`` per step, a squared error,
@@ -88,7 +96,12 @@ def best_mode_losses(gauss: torch.Tensor, logits: torch.Tensor, future: torch.Te
         nll = (_LOG_2PI + 0.5 * (y - gauss[..., :2]).square().sum(-1)).sum(-1)  # [B, L]
     else:
         nll = bivariate_nll(gauss, y).sum(-1)  # [B, L]
-    best = nll.detach().argmin(1)
+    if select == "nll":
+        best = nll.detach().argmin(1)
+    elif select == "ade":
+        best = (y - gauss[..., :2]).detach().norm(dim=-1).mean(-1).argmin(1)
+    else:
+        raise ValueError(f"best_mode_losses: select must be one of {', '.join(BEST_MODES)}, got {select!r}")
     reg = nll.gather(1, best[:, None]).mean()
     cls = F.cross_entropy(logits.to(nll.dtype), best)
     return reg, cls, best

@@ -78,7 +78,7 @@ from torch import nn
 from .backbone import BackboneConfig, RasterBackbone
 from .config_base import ConfigBase
 from .config_base import fail as _fail
-from .losses import best_mode_losses, gaussian_params, offroad_distance
+from .losses import BEST_MODES, best_mode_losses, gaussian_params, offroad_distance
 
 __all__ = ["MHAJAMConfig", "MHAAConfig", "MHAMConfig", "MHASAMConfig", "MHAJAHConfig",
            "MHAJAMOffroadConfig", "MHAJAM", "GridAttention", "VARIANTS", "PAPER_OVERRIDES", "probe_bf16",
@@ -152,6 +152,10 @@ class MHAJAMConfig(ConfigBase):
     (MTP in the same budget: 3.88 / 1.84 / 1.71); 0.5 and 100 was behind 30 at every epoch it ran.
     With ``decoder="mlp"`` (256 units): 10: 3.59 / 1.44 / 1.30; 30: 3.42 / 1.42 / 1.25; 100: 3.34 /
     1.55 / 1.41."""
+    best_mode: str = "nll"
+    """How the mode l* that L_reg trains and L_cl targets is chosen (:func:`predictor.losses.best_mode_losses`
+    ``select``): ``nll``, the paper's, the mode of least NLL; ``ade``, MTP's (not the paper's), the
+    mode whose means lie closest to the ground truth on average."""
     offroad_weight: float = 0.0
     """lambda_or (0: the off-road term is reported but not trained on)."""
     map_coordinates: bool = False
@@ -207,6 +211,8 @@ class MHAJAMConfig(ConfigBase):
             object.__setattr__(self, n, (int(v[0]), int(v[1])))
         if self.decoder not in _DECODERS:
             _fail(cn, "decoder", f"{self.decoder!r} is not one of {', '.join(_DECODERS)}")
+        if self.best_mode not in BEST_MODES:
+            _fail(cn, "best_mode", f"{self.best_mode!r} is not one of {', '.join(BEST_MODES)}")
         if self.context not in _CONTEXTS:
             _fail(cn, "context", f"{self.context!r} is not one of {', '.join(_CONTEXTS)}")
         for n in ("joint_heads", "map_coordinates"):
@@ -580,7 +586,8 @@ class MHAJAM(nn.Module):
         if c.regression_warmup_steps > 0 and self.training and torch.is_grad_enabled():
             warm = bool(self.trained_steps < c.regression_warmup_steps)
             self.trained_steps += 1
-        reg, cls, _ = best_mode_losses(gauss, out["logits"].float(), gt.float(), unit_sigma=warm)
+        reg, cls, _ = best_mode_losses(gauss, out["logits"].float(), gt.float(), unit_sigma=warm,
+                                       select=c.best_mode)
         terms = {"regression": reg, "classification": cls}
         total = reg + c.cls_weight * cls
         dist = batch.get("distance")

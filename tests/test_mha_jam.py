@@ -437,6 +437,38 @@ def test_unit_sigma_losses_are_the_nll_with_sigmas_one_and_rho_zero():
     assert torch.equal(best, sq.argmin(1))
 
 
+def test_best_mode_ade_picks_the_nearest_means_and_trains_that_mode():
+    g = torch.Generator().manual_seed(5)
+    future = torch.randn(3, 6, 2, generator=g) * 3
+    gauss = gaussian_params(torch.randn(3, 2, 6, 5, generator=g), 0.5, 0.99)
+    # mode 0: means 1 m off with sigmas of 1 m (a small NLL); mode 1: means 0.5 m off with sigmas of
+    # 5 cm (a huge NLL, but the nearer trajectory)
+    gauss[:, 0, :, :2], gauss[:, 0, :, 2:4] = future + 1.0, 1.0
+    gauss[:, 1, :, :2], gauss[:, 1, :, 2:4] = future - 0.5, 0.05
+    gauss[..., 4] = 0.0
+    logits = torch.zeros(3, 2)
+    nll = bivariate_nll(gauss, future[:, None]).sum(-1)
+    _, _, by_nll = best_mode_losses(gauss, logits, future)
+    reg, cls, by_ade = best_mode_losses(gauss, logits, future, select="ade")
+    assert torch.equal(by_nll, torch.zeros(3, dtype=torch.long)) and torch.equal(by_nll, nll.argmin(1))
+    assert torch.equal(by_ade, torch.ones(3, dtype=torch.long))
+    torch.testing.assert_close(reg, nll[:, 1].mean())  # L_reg trains the ADE-best mode's NLL
+    torch.testing.assert_close(cls, torch.nn.functional.cross_entropy(logits, by_ade))
+    with pytest.raises(ValueError, match="select"):
+        best_mode_losses(gauss, logits, future, select="fde")
+
+
+def test_best_mode_is_a_validated_config_field_used_by_the_loss():
+    m = small(best_mode="ade")
+    b = batch()
+    out = m(b)
+    ref = best_mode_losses(out["gauss"].float(), out["logits"].float(), b["future"].float(), select="ade")
+    torch.testing.assert_close(m.loss(out, b)["regression"], ref[0])
+    torch.testing.assert_close(m.loss(out, b)["classification"], ref[1])
+    with pytest.raises(ValueError, match="best_mode"):
+        small(best_mode="fde")
+
+
 def test_regression_warmup_counts_training_steps_then_switches_to_the_nll():
     m = small(regression_warmup_steps=2)
     b = batch()

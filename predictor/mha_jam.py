@@ -155,7 +155,11 @@ class MHAJAMConfig(ConfigBase):
     best_mode: str = "nll"
     """How the mode l* that L_reg trains and L_cl targets is chosen (:func:`predictor.losses.best_mode_losses`
     ``select``): ``nll``, the paper's, the mode of least NLL; ``ade``, MTP's (not the paper's), the
-    mode whose means lie closest to the ground truth on average."""
+    mode whose means lie closest to the ground truth on average. ``ade`` did not rank the modes
+    better in the short ``val`` runs of ``cls_weight`` (minADE_1 / 5 / 10): with the ``mlp`` decoder
+    3.58 / 1.51 / 1.06 against 3.42 / 1.42 / 1.25 for ``nll``; with the paper's decoder 4.12 / 2.00 /
+    1.33 against 3.72 / 1.99 / 1.31. It spreads the modes (minADE_10 falls) but the most probable
+    ones get worse."""
     offroad_weight: float = 0.0
     """lambda_or (0: the off-road term is reported but not trained on)."""
     map_coordinates: bool = False

@@ -167,7 +167,7 @@ def _write(out: Path, report: dict, rep: dict) -> None:
         series["paper (nuScenes)"] = {f"{k}_{L}": PAPER_TABLE2[k][PAPER_TABLE2["L"].index(L)]
                                       for L in Ls for k in ("minADE_L", "minFDE_L", "missrate_L_2")}
     img = line_panels([("MinADE_L (m)", "minADE_L_{}"), ("MinFDE_L (m)", "minFDE_L_{}"),
-                       ("MissRate_L,2", "missrate_L_2_{}")], series, Ls)
+                       ("MissRate_L,2", "missrate_L_2_{}")], series, Ls, xlabel="L")
     write_png(out / "heads.png", img)
     as_json = {**report, "heads": {str(L): v for L, v in heads.items()}}
     _atomic_write_bytes(out / "ablation.json", (json.dumps(as_json, indent=2) + "\n").encode())

@@ -25,10 +25,11 @@ def _nice_ticks(lo: float, hi: float, n: int = 5) -> list[float]:
 
 
 def line_panels(panels: Sequence[tuple[str, str]], series: dict[str, dict[str, float]], xs: Sequence[int],
-                panel_size: tuple[int, int] = (420, 320)) -> np.ndarray:
+                panel_size: tuple[int, int] = (420, 320), xlabel: str = "k") -> np.ndarray:
     """RGB uint8 image of side-by-side panels. ``panels``: (title, key pattern with ``{}`` for x);
     ``series``: name -> {key: value}; each panel plots ``series[name][pattern.format(x)]`` against x,
-    with a shared legend below."""
+    with a shared legend below. Every x is labelled where there are at most 8, else the ends and
+    the multiples of 5."""
     import cv2
 
     W, H = panel_size
@@ -53,10 +54,10 @@ def line_panels(panels: Sequence[tuple[str, str]], series: dict[str, dict[str, f
             cv2.line(img, a, b, grey, 1)
             cv2.putText(img, f"{t:g}", (x0 + 5, a[1] + 4), font, 0.38, black, 1, cv2.LINE_AA)
         for x in xs:
-            if x in (xs[0], xs[-1]) or x % 5 == 0:
+            if len(xs) <= 8 or x in (xs[0], xs[-1]) or x % 5 == 0:
                 u, v = px(x, ylo)
                 cv2.putText(img, str(x), (u - 5, v + 16), font, 0.38, black, 1, cv2.LINE_AA)
-        cv2.putText(img, "k", (x0 + W // 2, H - 8), font, 0.45, black, 1, cv2.LINE_AA)
+        cv2.putText(img, xlabel, (x0 + W // 2, H - 8), font, 0.45, black, 1, cv2.LINE_AA)
         for i, s in enumerate(series):
             pts = np.array([px(x, series[s][pattern.format(x)]) for x in xs], np.int32)
             colour = PALETTE[i % len(PALETTE)]

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Reproduce results/nuscenes: MHA-JAM and the paper's baselines on the nuscenes preset (32,186 / 8,560 / 9,041
 # instances), Table I on test and on test_unseen (layouts never seen in training).
-# About 5 hours on 2 idle CPU cores (each MHA-JAM ~1 hour, ~45 min with the mlp decoder);
+# About 7 hours on 2 idle CPU cores (each MHA-JAM ~1 hour, ~45 min with the mlp decoder; the 12-epoch pair ~1.5 hours);
 # pass a device to use a GPU: bash scripts/baselines.sh cuda
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -24,10 +24,25 @@ for m in mha-jam mha-jam-offroad; do
       --set model.decoder_hidden=256 --out "$RUNS/$m-mlp" --device "$DEVICE"
   fi
 done
+# 12 epochs: MHA-JAM (off-road, mlp decoder) and MTP at equal budget (results/nuscenes/epochs12)
+if [ ! -f "$RUNS/mha-jam-offroad-mlp-12/best.pt" ]; then
+  .venv/bin/jam train --data "$DATA" --model mha-jam-offroad --set epochs=12 --set model.decoder=mlp \
+    --set model.decoder_hidden=256 --out "$RUNS/mha-jam-offroad-mlp-12" --device "$DEVICE"
+fi
+if [ ! -f "$RUNS/mtp-12/best.pt" ]; then
+  .venv/bin/jam train --data "$DATA" --model mtp --set epochs=12 --out "$RUNS/mtp-12" --device "$DEVICE"
+fi
 MODELS=cv,oracle,mha-jam,mha-jam-offroad,mha-jam-mlp,mha-jam-offroad-mlp,mtp,multipath,covernet
 .venv/bin/jam evaluate --data "$DATA" --split test --models "$MODELS" \
   --runs "$RUNS" --device "$DEVICE" --out "$OUT"
 .venv/bin/jam evaluate --data "$DATA" --split test_unseen --models "$MODELS" \
   --runs "$RUNS" --device "$DEVICE" --out "$OUT/test_unseen"
+for s in test test_unseen; do
+  o="$OUT/epochs12"; [ "$s" = test_unseen ] && o="$OUT/epochs12/test_unseen"
+  .venv/bin/jam evaluate --data "$DATA" --split "$s" --models "cv,$RUNS/mha-jam-offroad-mlp-12,$RUNS/mtp-12" \
+    --device "$DEVICE" --out "$o"
+done
+cp "$RUNS/mha-jam-offroad-mlp-12/metrics.jsonl" "$OUT/epochs12/train_mha-jam-offroad-mlp.jsonl"
+cp "$RUNS/mtp-12/metrics.jsonl" "$OUT/epochs12/train_mtp.jsonl"
 for m in mha-jam mha-jam-offroad mha-jam-mlp mha-jam-offroad-mlp mtp multipath covernet; do cp "$RUNS/$m/metrics.jsonl" "$OUT/train_$m.jsonl"; done
 .venv/bin/jam visualize --run "$RUNS/mha-jam" --data "$DATA" --out "$OUT/attention" --max-instances 2000

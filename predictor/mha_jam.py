@@ -117,7 +117,8 @@ class MHAJAMConfig(ConfigBase):
     1.25 at 1.3x the training speed; a forget-gate bias of 1 in the LSTM and per-step offsets
     summed into positions did not close the gap. Trained 8 epochs on the ``nuscenes`` preset, best
     validation minADE_5 1.273 (``lstm``) against 0.982 (``mlp``); MTP's is 0.935
-    (``results/nuscenes``)."""
+    (``results/nuscenes``). Trained 12, ``mha-jam-offroad`` with ``mlp`` reaches 0.935 against MTP's
+    0.937 and is the best learned model on 9 of the 11 ``test`` metrics (``results/nuscenes/epochs12``)."""
     decoder_hidden: int = 128
     """Decoder LSTM units (paper: 128), or the width of the ``mlp`` decoder's hidden layer."""
     hidden: int = 256

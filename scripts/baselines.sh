@@ -46,3 +46,4 @@ cp "$RUNS/mha-jam-offroad-mlp-12/metrics.jsonl" "$OUT/epochs12/train_mha-jam-off
 cp "$RUNS/mtp-12/metrics.jsonl" "$OUT/epochs12/train_mtp.jsonl"
 for m in mha-jam mha-jam-offroad mha-jam-mlp mha-jam-offroad-mlp mtp multipath covernet; do cp "$RUNS/$m/metrics.jsonl" "$OUT/train_$m.jsonl"; done
 .venv/bin/jam visualize --run "$RUNS/mha-jam" --data "$DATA" --out "$OUT/attention" --max-instances 2000
+.venv/bin/jam visualize --run "$RUNS/mha-jam-offroad-mlp-12" --data "$DATA" --out "$OUT/epochs12/attention" --max-instances 2000

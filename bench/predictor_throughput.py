@@ -36,6 +36,9 @@ import torch  # noqa: E402
 from predictor.mha_jam import probe_bf16  # noqa: E402
 from predictor.registry import build_model  # noqa: E402
 
+#: MHA-JAM's non-paper decoder, as in the mlp rows of results/nuscenes
+MLP_DECODER = {"decoder": "mlp", "decoder_hidden": 256}
+
 
 def synthetic_batch(B: int, H: int, W: int, seed: int = 0, N: int = 24, T: int = 5, F: int = 12,
                     grid: tuple[int, int] = (28, 28)) -> dict[str, torch.Tensor]:
@@ -117,7 +120,7 @@ def main() -> None:
     res["mtp_train_samples_per_second"] = train_rate("mtp", {}, b32, args.blocks, args.steps, bf16)
     res["infer_ms_16_targets"] = infer_ms("mha-jam", {}, b16, args.blocks, 3 * args.steps, bf16)
     res["mtp_infer_ms_16_targets"] = infer_ms("mtp", {}, b16, args.blocks, 3 * args.steps, bf16)
-    mlp = {"decoder": "mlp", "decoder_hidden": 256}  # the non-paper decoder of results/nuscenes' mlp rows
+    mlp = MLP_DECODER
     res["mlp_train_samples_per_second"] = train_rate("mha-jam", mlp, b32, args.blocks, args.steps, bf16)
     res["mlp_infer_ms_16_targets"] = infer_ms("mha-jam", mlp, b16, args.blocks, 3 * args.steps, bf16)
     tr, it = res["train_samples_per_second"], res["infer_ms_16_targets"]

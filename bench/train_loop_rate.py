@@ -5,7 +5,8 @@
 
 Each model trains one epoch of ``--batches`` batches through :func:`training.train.train` (the real
 loader with its 2 workers, channels_last, the training step, its progress bar off) with the
-``default`` config; the loop's own figure is ``train_samples_per_second`` of that epoch in its
+``default`` config and bf16 autocast where :func:`predictor.mha_jam.probe_bf16` finds it faster
+(the same choice for the bench); the loop's own figure is ``train_samples_per_second`` of that epoch in its
 ``metrics.jsonl`` (the training phase only: validation is one batch and not counted). Then the same
 model config is timed on the synthetic batch of ``predictor_throughput.py``. Models: MHA-JAM with
 the paper's LSTM decoder (``mha-jam``), with ``model.decoder=mlp`` (``mha-jam-mlp``), and MTP.
@@ -29,15 +30,15 @@ sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 sys.path.insert(0, os.path.dirname(__file__))
 
 import torch  # noqa: E402
-from predictor_throughput import synthetic_batch, train_rate  # noqa: E402
+from predictor_throughput import MLP_DECODER, synthetic_batch, train_rate  # noqa: E402
 
+from predictor.mha_jam import probe_bf16  # noqa: E402
 from training.config import train_config  # noqa: E402
 from training.datagen import generate, preset_config  # noqa: E402
 from training.train import train  # noqa: E402
 
 #: bench name -> (registered model, model overrides)
-MODELS = {"mha-jam": ("mha-jam", {}), "mha-jam-mlp": ("mha-jam", {"decoder": "mlp", "decoder_hidden": 256}),
-          "mtp": ("mtp", {})}
+MODELS = {"mha-jam": ("mha-jam", {}), "mha-jam-mlp": ("mha-jam", MLP_DECODER), "mtp": ("mtp", {})}
 
 
 def main() -> None:
@@ -50,6 +51,7 @@ def main() -> None:
     if args.batches < 10:
         raise SystemExit(f"--batches must be at least 10, got {args.batches}")
     torch.set_num_threads(args.threads)
+    bf16 = bool(probe_bf16()["use_bf16"])  # one decision for the loop and the bench, as the issue asks
     tmp = Path(tempfile.mkdtemp(prefix="jam-loop-"))
     try:
         data = args.data
@@ -60,12 +62,12 @@ def main() -> None:
         b32 = synthetic_batch(32, 100, 100)
         for name, (model, over) in MODELS.items():
             cfg = train_config("default", model, epochs=1, max_train_batches=args.batches, max_val_batches=1,
-                               bf16=False, model=over)
+                               bf16=bf16, model=over)
             run = tmp / name
             train(data, model, cfg, run, progress=False)
             rec = json.loads((run / "metrics.jsonl").read_text().splitlines()[-1])
             loop = float(rec["train_samples_per_second"])
-            bench = train_rate(model, over, b32, args.blocks, 3, False)
+            bench = train_rate(model, over, b32, args.blocks, 3, bf16)
             res[f"{name}_loop_samples_per_second"] = loop
             res[f"{name}_bench_samples_per_second"] = bench
             res[f"{name}_loop_over_bench"] = loop / bench

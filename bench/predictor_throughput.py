@@ -7,10 +7,15 @@ a random 0..24 are filled per sample, 12 future steps, 9-channel uint8 rasters, 
 map), as the training loop sees it (channels_last raster and model). Training = forward, loss,
 backward, gradient clipping, Adam step; inference = ``model(batch)`` of 16 targets in eval mode
 under ``no_grad``. Each figure is the median of ``--blocks`` blocks of ``--steps`` steps after a
-warm-up, on ``--threads`` threads.
+warm-up, on ``--threads`` threads; the models compared are timed in interleaved blocks (MHA-JAM,
+MTP, MHA-JAM mlp, MHA-JAM, ...), so their ratios are side by side even on a noisy machine.
 
 * default: MHA-JAM (light CNN, 100x100 raster at 0.5 m/px, 28x28 grid, L = 16) vs MTP (same CNN);
   also MHA-JAM with ``model.decoder=mlp`` (``mlp_*`` keys), the non-paper decoder.
+* decoder: the paper's LSTM decoder alone (128 inputs, 128 units, 12 steps) as the model runs it on
+  the CPU (:func:`predictor.const_lstm.const_input_lstm`, ``decoder_const_*``) and as the fused
+  ``nn.LSTM`` with the same weights (``decoder_fused_*``): forward and backward over B L = 512 rows
+  (a training batch), and forward without gradients over 256 rows (16 targets).
 * paper: MHA-JAM's paper config (500x500 raster at 0.1 m/px, resized to 224x224, ResNet-50 cut
   after conv3_x: 28x28x512) vs MTP on the same trunk fed 224x224 directly (MTP has no resize; the
   resize is MHA-JAM's cost, counted in its figure).
@@ -33,6 +38,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
 import torch  # noqa: E402
 
+from predictor.const_lstm import const_input_lstm  # noqa: E402
 from predictor.mha_jam import probe_bf16  # noqa: E402
 from predictor.registry import build_model  # noqa: E402
 
@@ -59,17 +65,27 @@ def synthetic_batch(B: int, H: int, W: int, seed: int = 0, N: int = 24, T: int =
 
 
 def _median_rate(fn, n_items: int, blocks: int, steps: int) -> float:
-    fn()  # warm-up
-    rates = []
+    return _median_rates({"": fn}, n_items, blocks, steps)[""]
+
+
+def _median_rates(fns: dict, n_items: int, blocks: int, steps: int) -> dict[str, float]:
+    """Items per second of each function: after one warm-up call each, ``blocks`` rounds in which
+    every function runs a block of ``steps`` calls in turn (interleaved, so a slow spell of this
+    shared machine falls on all of them alike); the median over blocks."""
+    for fn in fns.values():
+        fn()
+    rates: dict[str, list[float]] = {k: [] for k in fns}
     for _ in range(blocks):
-        t0 = time.perf_counter()
-        for _ in range(steps):
-            fn()
-        rates.append(n_items * steps / (time.perf_counter() - t0))
-    return statistics.median(rates)
+        for k, fn in fns.items():
+            t0 = time.perf_counter()
+            for _ in range(steps):
+                fn()
+            rates[k].append(n_items * steps / (time.perf_counter() - t0))
+    return {k: statistics.median(v) for k, v in rates.items()}
 
 
-def train_rate(name: str, cfg: dict, batch: dict, blocks: int, steps: int, bf16: bool) -> float:
+def train_step(name: str, cfg: dict, batch: dict, bf16: bool):
+    """One training step of a fresh model (forward, loss, backward, clipping, Adam), as a closure."""
     torch.manual_seed(0)
     model = build_model(name, cfg).to(memory_format=torch.channels_last).train()
     opt = torch.optim.Adam(model.parameters(), lr=1e-4)
@@ -85,10 +101,11 @@ def train_rate(name: str, cfg: dict, batch: dict, blocks: int, steps: int, bf16:
         torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
         opt.step()
 
-    return _median_rate(step, len(batch["future"]), blocks, steps)
+    return step
 
 
-def infer_ms(name: str, cfg: dict, batch: dict, blocks: int, steps: int, bf16: bool) -> float:
+def infer_call(name: str, cfg: dict, batch: dict, bf16: bool):
+    """``model(batch)`` of a fresh model in eval mode under ``no_grad``, as a closure."""
     torch.manual_seed(0)
     model = build_model(name, cfg).to(memory_format=torch.channels_last).eval()
     amp = (lambda: torch.autocast("cpu", dtype=torch.bfloat16)) if bf16 else contextlib.nullcontext
@@ -97,7 +114,37 @@ def infer_ms(name: str, cfg: dict, batch: dict, blocks: int, steps: int, bf16: b
         with torch.no_grad(), amp():
             model(batch)
 
-    return 1000.0 / _median_rate(call, 1, blocks, steps)
+    return call
+
+
+def train_rate(name: str, cfg: dict, batch: dict, blocks: int, steps: int, bf16: bool) -> float:
+    return _median_rate(train_step(name, cfg, batch, bf16), len(batch["future"]), blocks, steps)
+
+
+def infer_ms(name: str, cfg: dict, batch: dict, blocks: int, steps: int, bf16: bool) -> float:
+    return 1000.0 / _median_rate(infer_call(name, cfg, batch, bf16), 1, blocks, steps)
+
+
+def decoder_ms(rows: int, train: bool, blocks: int, steps: int) -> tuple[float, float]:
+    """(const_input_lstm, fused nn.LSTM) milliseconds per call of the decoder LSTM, same weights."""
+    torch.manual_seed(0)
+    lstm = torch.nn.LSTM(128, 128, batch_first=True)
+    w = (lstm.weight_ih_l0, lstm.weight_hh_l0, lstm.bias_ih_l0, lstm.bias_hh_l0)
+    z = torch.randn(rows, 128, requires_grad=train)
+    g = torch.randn(rows, 12, 128)
+    fns = {"const": lambda: const_input_lstm(z, *w, 12), "fused": lambda: lstm(z[:, None].expand(-1, 12, -1))[0]}
+    calls = {}
+    for k, fn in fns.items():
+        if train:
+            def call(fn=fn):
+                (fn() * g).sum().backward()
+        else:
+            def call(fn=fn):
+                with torch.no_grad():
+                    fn()
+        calls[k] = call
+    r = _median_rates(calls, 1, blocks, steps)
+    return 1000.0 / r["const"], 1000.0 / r["fused"]
 
 
 def main() -> None:
@@ -116,13 +163,16 @@ def main() -> None:
     b32, b16 = synthetic_batch(32, 100, 100), synthetic_batch(16, 100, 100, seed=1)
     n_nb = int(b32["neighbour_class"].ge(0).sum())
     print(f"default: batch 32, 100x100 raster, {n_nb} neighbours in the batch")
-    res["train_samples_per_second"] = train_rate("mha-jam", {}, b32, args.blocks, args.steps, bf16)
-    res["mtp_train_samples_per_second"] = train_rate("mtp", {}, b32, args.blocks, args.steps, bf16)
-    res["infer_ms_16_targets"] = infer_ms("mha-jam", {}, b16, args.blocks, 3 * args.steps, bf16)
-    res["mtp_infer_ms_16_targets"] = infer_ms("mtp", {}, b16, args.blocks, 3 * args.steps, bf16)
     mlp = MLP_DECODER
-    res["mlp_train_samples_per_second"] = train_rate("mha-jam", mlp, b32, args.blocks, args.steps, bf16)
-    res["mlp_infer_ms_16_targets"] = infer_ms("mha-jam", mlp, b16, args.blocks, 3 * args.steps, bf16)
+    models = {"": ("mha-jam", {}), "mtp_": ("mtp", {}), "mlp_": ("mha-jam", mlp)}
+    rates = _median_rates({k: train_step(n, c, b32, bf16) for k, (n, c) in models.items()}, 32, args.blocks,
+                          args.steps)
+    for k, v in rates.items():
+        res[f"{k}train_samples_per_second"] = v
+    rates = _median_rates({k: infer_call(n, c, b16, bf16) for k, (n, c) in models.items()}, 1, args.blocks,
+                          3 * args.steps)
+    for k, v in rates.items():
+        res[f"{k}infer_ms_16_targets"] = 1000.0 / v
     tr, it = res["train_samples_per_second"], res["infer_ms_16_targets"]
     mtr, mit = res["mtp_train_samples_per_second"], res["mtp_infer_ms_16_targets"]
     print(f"  train: MHA-JAM {tr:.1f} samples/s, MTP {mtr:.1f} -> ratio {tr / mtr:.2f} (target >= 0.8)")
@@ -130,6 +180,12 @@ def main() -> None:
     mtr_, mit_ = res["mlp_train_samples_per_second"], res["mlp_infer_ms_16_targets"]
     print(f"  mlp decoder: train {mtr_:.1f} samples/s ({mtr_ / mtr:.2f}x MTP), "
           f"infer {mit_:.1f} ms ({mit_ / mit:.2f}x MTP)")
+    for key, rows, train in (("train_ms_512_rows", 512, True), ("infer_ms_256_rows", 256, False)):
+        res[f"decoder_const_{key}"], res[f"decoder_fused_{key}"] = decoder_ms(rows, train, args.blocks,
+                                                                              3 * args.steps)
+    print(f"  LSTM decoder alone: train 512 rows {res['decoder_const_train_ms_512_rows']:.1f} ms "
+          f"(fused nn.LSTM {res['decoder_fused_train_ms_512_rows']:.1f}), no-grad 256 rows "
+          f"{res['decoder_const_infer_ms_256_rows']:.1f} ms (fused {res['decoder_fused_infer_ms_256_rows']:.1f})")
     if args.no_paper:
         res["paper_train_samples_per_second"] = res["mtp_paper_train_samples_per_second"] = None
     else:
@@ -139,9 +195,9 @@ def main() -> None:
         trunk = {"kind": "resnet50", "resnet_stages": 2}
         print("paper: batch 32, MHA-JAM 500x500 raster resized to 224x224, MTP 224x224; ResNet-50 to conv3_x")
         blocks = max(3, args.blocks - 2)
-        res["paper_train_samples_per_second"] = train_rate(
-            "mha-jam", {"backbone": trunk, "input_size": (224, 224)}, pb, blocks, 1, bf16)
-        res["mtp_paper_train_samples_per_second"] = train_rate("mtp", {"backbone": trunk}, mb, blocks, 1, bf16)
+        r = _median_rates({"paper": train_step("mha-jam", {"backbone": trunk, "input_size": (224, 224)}, pb, bf16),
+                           "mtp_paper": train_step("mtp", {"backbone": trunk}, mb, bf16)}, 32, blocks, 1)
+        res["paper_train_samples_per_second"], res["mtp_paper_train_samples_per_second"] = r["paper"], r["mtp_paper"]
         ptr, mptr = res["paper_train_samples_per_second"], res["mtp_paper_train_samples_per_second"]
         print(f"  train: MHA-JAM {ptr:.2f} samples/s, MTP {mptr:.2f} -> ratio {ptr / mptr:.2f} (target >= 0.8)")
     res["matmul_gflops_fp32"] = probe["fp32_gflops"]

@@ -41,7 +41,8 @@ cells, L modes, F future steps):
    the map block stays on the CNN's h x w cells: its logits are resampled (U times the coarse
    logits) and the weights pulled back (U^T alpha), exactly the attention over U F_m.
 5. **Decoder**: one 128-unit LSTM shared by all modes, run once over B x L rows (no loop over modes)
-   with input z_l at every step (the fused ``nn.LSTM``); a fully connected
+   with input z_l at every step (on the CPU :func:`predictor.const_lstm.const_input_lstm`, which
+   projects the constant input once; the fused ``nn.LSTM`` elsewhere); a fully connected
    layer gives per step (mu_x, mu_y, sigma_x, sigma_y, rho) (:func:`predictor.losses.gaussian_params`).
    ``decoder="mlp"`` (not the paper's) replaces it with one shared two-layer perceptron from z_l to
    all steps' parameters at once (see :attr:`MHAJAMConfig.decoder` for why).
@@ -78,6 +79,7 @@ from torch import nn
 from .backbone import BackboneConfig, RasterBackbone
 from .config_base import ConfigBase
 from .config_base import fail as _fail
+from .const_lstm import const_input_lstm
 from .losses import BEST_MODES, best_mode_losses, gaussian_params, offroad_distance
 
 __all__ = ["MHAJAMConfig", "MHAAConfig", "MHAMConfig", "MHASAMConfig", "MHAJAHConfig",
@@ -422,9 +424,11 @@ class _Encoder(nn.Module):
 
 
 class _Decoder(nn.Module):
-    """LSTM over F steps with the context z as its input at every step (the fused ``nn.LSTM``:
-    measured here as fast as a step loop with the constant input projection hoisted, training, and
-    ~2.5x faster without gradients)."""
+    """LSTM over F steps with the context z as its input at every step. The weights are an
+    ``nn.LSTM``'s (its state-dict keys); on the CPU in fp32 it runs as
+    :func:`predictor.const_lstm.const_input_lstm` (the same function, with the constant input
+    projected once: ~1.9x faster to train at B L = 512 rows, ~1.3x without gradients, see
+    ``bench/predictor_throughput.py``); on CUDA or under autocast, as the fused ``nn.LSTM``."""
 
     def __init__(self, inp: int, hidden: int):
         super().__init__()
@@ -432,7 +436,10 @@ class _Decoder(nn.Module):
 
     def forward(self, z: torch.Tensor, steps: int) -> torch.Tensor:
         """[R, inp] -> hidden states [R, steps, H]."""
-        return self.lstm(z[:, None].expand(-1, steps, -1))[0]
+        m = self.lstm
+        if z.device.type == "cpu" and z.dtype == m.weight_ih_l0.dtype and not torch.is_autocast_enabled("cpu"):
+            return const_input_lstm(z, m.weight_ih_l0, m.weight_hh_l0, m.bias_ih_l0, m.bias_hh_l0, steps)
+        return m(z[:, None].expand(-1, steps, -1))[0]
 
 
 class MHAJAM(nn.Module):

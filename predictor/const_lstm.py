@@ -1,0 +1,118 @@
+"""An LSTM whose input is the same vector at every step (MHA-JAM's decoder: z_l at every future
+step), with its own forward and backward for the CPU.
+
+PyTorch's fused CPU LSTM (oneDNN) projects the input at every step and back-propagates through
+every step's input projection, although here the input never changes. Written by hand because no
+library op exploits that: the input projection ``W_ih z + b`` is computed once; in the backward
+the gate gradients of all steps sum to the one gradient of that projection (so ``dz``, ``dW_ih``
+and the biases' gradients are one matmul each, not one per step), and ``dW_hh`` is one matmul over
+all steps at once. The recurrence itself stays a loop of one matmul and a few element-wise ops per
+step. tanh is taken as ``2 sigmoid(2x) - 1`` (the same function; on the AVX2 machines this was
+built on, PyTorch's tanh runs about 3.7x slower than its sigmoid, and the sigmoid is taken over all
+four gates in one call).
+
+Measured on 2 threads at the default decoder size (128 inputs, 128 units, 12 steps): see
+``bench/predictor_throughput.py`` (its ``decoder_*`` keys).
+"""
+
+from __future__ import annotations
+
+import torch
+
+__all__ = ["const_input_lstm"]
+
+
+def _gate_scale(H: int, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
+    """[4H] multipliers of the gate pre-activations: 2 on the cell gate (tanh = 2 sigmoid(2x) - 1)."""
+    s = torch.ones(4 * H, dtype=dtype, device=device)
+    s[2 * H:3 * H] = 2.0
+    return s
+
+
+def _run(z, w_ih, w_hh, b, steps: int, keep: bool):
+    """The forward recurrence; ``keep``: also return what the backward needs."""
+    R, H = z.shape[0], w_hh.shape[1]
+    scale = _gate_scale(H, z.dtype, z.device)
+    xp = torch.addmm(b * scale, z, (w_ih * scale[:, None]).t())  # [R, 4H], the input side, once
+    whh_t = (w_hh * scale[:, None]).t()
+    hs = z.new_empty(steps, R, H)
+    acts = z.new_empty(steps, R, 4 * H) if keep else None  # i, f, g, o after their nonlinearity
+    cs = z.new_empty(steps, R, H) if keep else None  # c_t
+    tcs = z.new_empty(steps, R, H) if keep else None  # tanh(c_t)
+    c = None
+    for t in range(steps):
+        pre = xp if t == 0 else torch.addmm(xp, hs[t - 1], whh_t)
+        a = torch.sigmoid(pre, out=acts[t]) if keep else torch.sigmoid(pre)
+        g = a[:, 2 * H:3 * H]
+        g.mul_(2.0).sub_(1.0)  # tanh of the cell gate
+        i, f, o = a[:, :H], a[:, H:2 * H], a[:, 3 * H:]
+        c_new = i * g if c is None else torch.addcmul(i * g, f, c)
+        if keep:
+            cs[t] = c_new
+            tc = torch.sigmoid(c_new.mul(2.0), out=tcs[t]).mul_(2.0).sub_(1.0)
+        else:
+            tc = torch.sigmoid(c_new * 2.0).mul_(2.0).sub_(1.0)
+        torch.mul(o, tc, out=hs[t])
+        c = c_new
+    return hs, acts, cs, tcs
+
+
+class _ConstInputLSTM(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, z, w_ih, w_hh, b_ih, b_hh, steps):
+        hs, acts, cs, tcs = _run(z, w_ih, w_hh, b_ih + b_hh, steps, keep=True)
+        ctx.save_for_backward(z, w_ih, w_hh, hs, acts, cs, tcs)
+        return hs.transpose(0, 1)  # [R, steps, H]
+
+    @staticmethod
+    def backward(ctx, dout):
+        z, w_ih, w_hh, hs, acts, cs, tcs = ctx.saved_tensors
+        F_, R, H = hs.shape
+        dH = dout.transpose(0, 1)  # [F, R, H]
+        dA = torch.empty_like(acts)  # d loss / d pre-activation, per step
+        other = acts.new_empty(R, 4, H)  # per step: what multiplies dc (i, f, g gates) or dh (o gate)
+        dh = dc = None
+        for t in range(F_ - 1, -1, -1):  # per-step work stays in cache ([R, 4H])
+            a = acts[t]
+            i, f, g, o = a[:, :H], a[:, H:2 * H], a[:, 2 * H:3 * H], a[:, 3 * H:]
+            tc = tcs[t]
+            dh = dH[t] if dh is None else dH[t] + dh
+            q = (1 - tc * tc).mul_(o)  # dc_t / dh_t through h_t = o tanh(c_t)
+            dc = dh * q if dc is None else torch.addcmul(dc, dh, q)
+            other[:, 0] = g
+            if t:
+                other[:, 1] = cs[t - 1]
+            else:
+                other[:, 1].zero_()
+            other[:, 2] = i
+            other[:, 3] = tc
+            d = dA[t].view(R, 4, H)
+            torch.mul(a, 1 - a, out=dA[t])  # sigmoid' of the i, f, o gates
+            d[:, 2] = 1 - g * g  # tanh' of the cell gate
+            d.mul_(other)
+            d[:, :3].mul_(dc[:, None])
+            d[:, 3].mul_(dh)
+            if t:
+                dc = dc * f
+                dh = dA[t] @ w_hh
+        dxp = dA.sum(0)  # [R, 4H]: the input projection is shared by all steps
+        db = dxp.sum(0)
+        dz = dxp @ w_ih if ctx.needs_input_grad[0] else None
+        dw_ih = dxp.t() @ z
+        dw_hh = dA[1:].reshape(-1, 4 * H).t() @ hs[:-1].reshape(-1, H)  # h_{-1} = 0
+        return dz, dw_ih, dw_hh, db, db, None
+
+
+def const_input_lstm(z: torch.Tensor, w_ih: torch.Tensor, w_hh: torch.Tensor, b_ih: torch.Tensor,
+                     b_hh: torch.Tensor, steps: int) -> torch.Tensor:
+    """Hidden states [R, steps, H] of a one-layer LSTM (PyTorch's gate order and equations, zero
+    initial state) fed ``z`` [R, I] at every one of ``steps`` steps: equal to
+    ``nn.LSTM(I, H, batch_first=True)(z[:, None].expand(-1, steps, -1))[0]`` with the same weights,
+    to float rounding. Differentiable in ``z`` and all weights (first order)."""
+    if steps < 1:
+        raise ValueError(f"const_input_lstm: steps must be >= 1, got {steps}")
+    if z.dim() != 2 or z.shape[1] != w_ih.shape[1]:
+        raise ValueError(f"const_input_lstm: z must be [rows, {w_ih.shape[1]}], got {tuple(z.shape)}")
+    if torch.is_grad_enabled() and any(t.requires_grad for t in (z, w_ih, w_hh, b_ih, b_hh)):
+        return _ConstInputLSTM.apply(z, w_ih, w_hh, b_ih, b_hh, steps)
+    return _run(z, w_ih, w_hh, b_ih + b_hh, steps, keep=False)[0].transpose(0, 1)

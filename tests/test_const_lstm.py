@@ -1,0 +1,71 @@
+"""The constant-input LSTM (MHA-JAM's CPU decoder) against PyTorch's nn.LSTM: the same outputs and
+the same gradients, for any shape; and the model's decoder runs it with nn.LSTM's weights."""
+
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from predictor.const_lstm import const_input_lstm
+from predictor.mha_jam import MHAJAM, MHAJAMConfig
+
+
+def _lstm(inp: int, hidden: int, dtype=torch.float32, seed=0):
+    torch.manual_seed(seed)
+    m = torch.nn.LSTM(inp, hidden, batch_first=True).to(dtype)
+    return m, [m.weight_ih_l0, m.weight_hh_l0, m.bias_ih_l0, m.bias_hh_l0]
+
+
+@settings(max_examples=25, deadline=None)
+@given(rows=st.integers(1, 9), inp=st.integers(1, 7), hidden=st.integers(1, 6), steps=st.integers(1, 7),
+       seed=st.integers(0, 2 ** 16))
+def test_outputs_and_every_gradient_equal_nn_lstm(rows, inp, hidden, steps, seed):
+    m, w = _lstm(inp, hidden, torch.float64, seed)
+    z = torch.randn(rows, inp, dtype=torch.float64, requires_grad=True)
+    ref = m(z[:, None].expand(-1, steps, -1))[0]
+    out = const_input_lstm(z, *w, steps)
+    assert out.shape == (rows, steps, hidden)
+    torch.testing.assert_close(out, ref, rtol=1e-12, atol=1e-12)
+    g = torch.randn_like(ref)
+    for a, b in zip(torch.autograd.grad((ref * g).sum(), [z, *w]), torch.autograd.grad((out * g).sum(), [z, *w])):
+        torch.testing.assert_close(b, a, rtol=1e-10, atol=1e-12)
+
+
+def test_float32_at_the_decoders_size_and_without_gradients():
+    m, w = _lstm(128, 128)
+    z = torch.randn(64, 128, requires_grad=True)
+    ref = m(z[:, None].expand(-1, 12, -1))[0]
+    out = const_input_lstm(z, *w, 12)
+    torch.testing.assert_close(out, ref, rtol=1e-5, atol=1e-6)
+    g = torch.randn_like(ref)
+    for a, b in zip(torch.autograd.grad((ref * g).sum(), [z, *w]), torch.autograd.grad((out * g).sum(), [z, *w])):
+        torch.testing.assert_close(b, a, rtol=1e-4, atol=1e-5)
+    with torch.no_grad():
+        torch.testing.assert_close(const_input_lstm(z, *w, 12), ref, rtol=1e-5, atol=1e-6)
+
+
+def test_gradcheck():
+    torch.manual_seed(1)
+    args = [torch.randn(3, 4, dtype=torch.float64, requires_grad=True)]
+    args += [torch.randn(*s, dtype=torch.float64, requires_grad=True) for s in ((12, 4), (12, 3), (12,), (12,))]
+    assert torch.autograd.gradcheck(lambda *a: const_input_lstm(*a, 5), args)
+
+
+def test_bad_inputs_name_the_argument():
+    _, w = _lstm(4, 3)
+    with pytest.raises(ValueError, match="steps"):
+        const_input_lstm(torch.randn(2, 4), *w, 0)
+    with pytest.raises(ValueError, match=r"z must be \[rows, 4\]"):
+        const_input_lstm(torch.randn(2, 5), *w, 3)
+
+
+def test_the_models_decoder_equals_its_nn_lstm_and_keeps_its_state_dict_keys():
+    cfg = MHAJAMConfig(modes=4, head_dim=8, embed_dim=8, encoder_hidden=8, decoder_hidden=16, hidden=16,
+                       future_steps=6, grid=(8, 8), backbone={"widths": [4, 8, 8]})
+    model = MHAJAM(cfg)
+    assert {"decoder.lstm.weight_ih_l0", "decoder.lstm.weight_hh_l0"} <= set(model.state_dict())
+    z = torch.randn(5, model.decoder.lstm.input_size, requires_grad=True)
+    out = model.decoder(z, 6)
+    ref = model.decoder.lstm(z[:, None].expand(-1, 6, -1))[0]
+    torch.testing.assert_close(out, ref, rtol=1e-5, atol=1e-6)
+    assert type(out.grad_fn).__name__ == "_ConstInputLSTMBackward"  # the CPU path, not nn.LSTM's

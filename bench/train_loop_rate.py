@@ -1,15 +1,19 @@
 """MHA-JAM's and MTP's training rate inside ``jam train`` beside the synthetic-batch rate of
 ``bench/predictor_throughput.py``, measured in the same run. Last line: JSON.
 
-    python bench/train_loop_rate.py [--data DIR] [--batches 150] [--threads 2]
+    python bench/train_loop_rate.py [--data DIR] [--batches 100] [--rounds 3] [--threads 2]
 
-Each model trains one epoch of ``--batches`` batches through :func:`training.train.train` (the real
-loader with its 2 workers, channels_last, the training step, its progress bar off) with the
-``default`` config and bf16 autocast where :func:`predictor.mha_jam.probe_bf16` finds it faster
-(the same choice for the bench); the loop's own figure is ``train_samples_per_second`` of that epoch in its
-``metrics.jsonl`` (the training phase only: validation is one batch and not counted). Then the same
-model config is timed on the synthetic batch of ``predictor_throughput.py``. Models: MHA-JAM with
-the paper's LSTM decoder (``mha-jam``), with ``model.decoder=mlp`` (``mha-jam-mlp``), and MTP.
+Each model is measured in its own subprocess (so no model's figures depend on the models timed
+before it in the same process), in ``--rounds`` rounds; in each round every model in turn runs a
+block of the synthetic bench (``predictor_throughput.py``'s batch and step) and then one ``jam
+train`` epoch of ``--batches`` batches through :func:`training.train.train` (the real loader with
+its 2 workers, channels_last, the training step, its progress bar off) with the ``default`` config.
+The loop's figure is ``train_samples_per_second`` of that epoch in its ``metrics.jsonl`` (the
+training phase only: validation is one batch and not counted). Rates are medians over rounds and
+ratios medians of the per-round ratios, so a slow spell of this shared machine (its speed was seen
+to change 2x within minutes) falls on the compared figures alike. bf16 autocast is on for both
+where :func:`predictor.mha_jam.probe_bf16` finds it faster. Models: MHA-JAM with the paper's LSTM
+decoder (``mha-jam``), with ``model.decoder=mlp`` (``mha-jam-mlp``), and MTP.
 Without ``--data`` the ``default`` dataset preset is generated into a temporary folder.
 
 The issue's target: inside ``jam train`` each rate is within 15% of the bench's (``loop_over_bench``
@@ -22,6 +26,8 @@ import argparse
 import json
 import os
 import shutil
+import statistics
+import subprocess
 import sys
 import tempfile
 from pathlib import Path
@@ -30,7 +36,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 sys.path.insert(0, os.path.dirname(__file__))
 
 import torch  # noqa: E402
-from predictor_throughput import MLP_DECODER, synthetic_batch, train_rate  # noqa: E402
+from predictor_throughput import MLP_DECODER, _median_rate, synthetic_batch, train_step  # noqa: E402
 
 from predictor.mha_jam import probe_bf16  # noqa: E402
 from training.config import train_config  # noqa: E402
@@ -41,41 +47,75 @@ from training.train import train  # noqa: E402
 MODELS = {"mha-jam": ("mha-jam", {}), "mha-jam-mlp": ("mha-jam", MLP_DECODER), "mtp": ("mtp", {})}
 
 
+def measure(name: str, data: str, batches: int, rounds: int, blocks: int, bf16: bool, tmp: Path) -> dict:
+    """One model's medians over ``rounds`` of (bench block, one loop epoch): samples/s."""
+    model, over = MODELS[name]
+    step = train_step(model, over, synthetic_batch(32, 100, 100), bf16)
+    loops, benches = [], []
+    for r in range(rounds):
+        benches.append(_median_rate(step, 32, blocks, 3))
+        cfg = train_config("default", model, epochs=1, max_train_batches=batches, max_val_batches=1,
+                           bf16=bf16, model=over)
+        run = tmp / f"{name}-{r}"
+        train(data, model, cfg, run, progress=False)
+        rec = json.loads((run / "metrics.jsonl").read_text().splitlines()[-1])
+        loops.append(float(rec["train_samples_per_second"]))
+        shutil.rmtree(run, ignore_errors=True)
+    return {"loop": statistics.median(loops), "bench": statistics.median(benches), "loops": loops, "benches": benches}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--data", help="dataset folder (default: generate the default preset into a temp folder)")
-    ap.add_argument("--batches", type=int, default=150, help="training batches in the loop")
-    ap.add_argument("--blocks", type=int, default=5, help="synthetic bench: blocks of 3 steps")
+    ap.add_argument("--batches", type=int, default=100, help="training batches per loop epoch")
+    ap.add_argument("--rounds", type=int, default=3, help="rounds of (bench block, loop epoch) per model")
+    ap.add_argument("--blocks", type=int, default=3, help="synthetic bench: blocks of 3 steps per round")
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--only", choices=sorted(MODELS), help=argparse.SUPPRESS)  # the per-model subprocess
+    ap.add_argument("--bf16", choices=("0", "1"), help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.batches < 10:
         raise SystemExit(f"--batches must be at least 10, got {args.batches}")
+    if args.rounds < 1:
+        raise SystemExit(f"--rounds must be at least 1, got {args.rounds}")
     torch.set_num_threads(args.threads)
-    bf16 = bool(probe_bf16()["use_bf16"])  # one decision for the loop and the bench, as the issue asks
     tmp = Path(tempfile.mkdtemp(prefix="jam-loop-"))
     try:
+        if args.only:
+            print(json.dumps(measure(args.only, args.data, args.batches, args.rounds, args.blocks,
+                                     args.bf16 == "1", tmp)))
+            return
+        bf16 = bool(probe_bf16()["use_bf16"])  # one decision for the loop and the bench, as the issue asks
         data = args.data
         if data is None:
             data = tmp / "data"
             generate(preset_config("default"), data, progress=False)
+        per: dict[str, dict[str, list[float]]] = {n: {"loop": [], "bench": []} for n in MODELS}
+        for r in range(args.rounds):  # rounds of all models in turn: a slow spell falls on all of them
+            for name in MODELS:
+                cmd = [sys.executable, __file__, "--only", name, "--data", str(data), "--batches", str(args.batches),
+                       "--rounds", "1", "--blocks", str(args.blocks), "--threads", str(args.threads),
+                       "--bf16", str(int(bf16))]
+                proc = subprocess.run(cmd, capture_output=True, text=True)
+                if proc.returncode != 0:
+                    raise SystemExit(f"{name}: the measuring subprocess failed:\n{proc.stderr[-3000:]}")
+                m = json.loads(proc.stdout.strip().splitlines()[-1])
+                per[name]["loop"].append(m["loop"])
+                per[name]["bench"].append(m["bench"])
+                print(f"round {r + 1}/{args.rounds} {name}: jam train {m['loop']:.1f} samples/s, "
+                      f"bench {m['bench']:.1f}", flush=True)
+        med = statistics.median
         res: dict[str, float] = {}
-        b32 = synthetic_batch(32, 100, 100)
-        for name, (model, over) in MODELS.items():
-            cfg = train_config("default", model, epochs=1, max_train_batches=args.batches, max_val_batches=1,
-                               bf16=bf16, model=over)
-            run = tmp / name
-            train(data, model, cfg, run, progress=False)
-            rec = json.loads((run / "metrics.jsonl").read_text().splitlines()[-1])
-            loop = float(rec["train_samples_per_second"])
-            bench = train_rate(model, over, b32, args.blocks, 3, bf16)
-            res[f"{name}_loop_samples_per_second"] = loop
-            res[f"{name}_bench_samples_per_second"] = bench
-            res[f"{name}_loop_over_bench"] = loop / bench
-            print(f"{name}: jam train {loop:.1f} samples/s, bench {bench:.1f} -> {loop / bench:.2f} (target >= 0.85)")
+        for name, v in per.items():
+            res[f"{name}_loop_samples_per_second"] = med(v["loop"])
+            res[f"{name}_bench_samples_per_second"] = med(v["bench"])
+            res[f"{name}_loop_over_bench"] = r_ = med([a / b for a, b in zip(v["loop"], v["bench"], strict=True)])
+            print(f"{name}: jam train {med(v['loop']):.1f} samples/s, bench {med(v['bench']):.1f}; loop over bench, "
+                  f"median of rounds: {r_:.2f} (target >= 0.85)")
         for name in ("mha-jam", "mha-jam-mlp"):
-            r = res[f"{name}_loop_samples_per_second"] / res["mtp_loop_samples_per_second"]
-            res[f"{name}_over_mtp_in_loop"] = r
-            print(f"{name} / mtp inside jam train: {r:.2f} (target >= 0.8)")
+            r_ = med([a / b for a, b in zip(per[name]["loop"], per["mtp"]["loop"], strict=True)])
+            res[f"{name}_over_mtp_in_loop"] = r_
+            print(f"{name} / mtp inside jam train, median of rounds: {r_:.2f} (target >= 0.8)")
         print(json.dumps({k: round(v, 3) for k, v in res.items()}))
     finally:
         shutil.rmtree(tmp, ignore_errors=True)

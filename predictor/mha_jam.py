@@ -425,10 +425,17 @@ class _Encoder(nn.Module):
 
 class _Decoder(nn.Module):
     """LSTM over F steps with the context z as its input at every step. The weights are an
-    ``nn.LSTM``'s (its state-dict keys); on the CPU in fp32 it runs as
-    :func:`predictor.const_lstm.const_input_lstm` (the same function, with the constant input
-    projected once: ~1.9x faster to train at B L = 512 rows, ~1.3x without gradients, see
-    ``bench/predictor_throughput.py``); on CUDA or under autocast, as the fused ``nn.LSTM``."""
+    ``nn.LSTM``'s (its state-dict keys); on the CPU in fp32, from :attr:`CONST_MIN_ROWS` rows up, it
+    runs as :func:`predictor.const_lstm.const_input_lstm` (the same function, with the constant
+    input projected once: ~1.9x faster to train at a batch's B L = 512 rows, ~1.3x without
+    gradients at 256, see ``bench/predictor_throughput.py``); on CUDA, under autocast, or for fewer
+    rows, as the fused ``nn.LSTM``."""
+
+    #: below this many rows the fused nn.LSTM's one call beats the constant-input loop's ~11 small
+    #: ops per step (measured on one thread: 6 rows 0.5 against 1.2 ms without gradients, 1.5
+    #: against 3.5 ms training; 48 rows 2.6 against 2.3 ms and 11.2 against 6.8 ms): the RL
+    #: feature's few vehicles times top-m modes
+    CONST_MIN_ROWS = 32
 
     def __init__(self, inp: int, hidden: int):
         super().__init__()
@@ -437,7 +444,8 @@ class _Decoder(nn.Module):
     def forward(self, z: torch.Tensor, steps: int) -> torch.Tensor:
         """[R, inp] -> hidden states [R, steps, H]."""
         m = self.lstm
-        if z.device.type == "cpu" and z.dtype == m.weight_ih_l0.dtype and not torch.is_autocast_enabled("cpu"):
+        if (z.device.type == "cpu" and z.shape[0] >= self.CONST_MIN_ROWS and z.dtype == m.weight_ih_l0.dtype
+                and not torch.is_autocast_enabled("cpu")):
             return const_input_lstm(z, m.weight_ih_l0, m.weight_hh_l0, m.bias_ih_l0, m.bias_hh_l0, steps)
         return m(z[:, None].expand(-1, steps, -1))[0]
 

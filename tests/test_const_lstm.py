@@ -16,6 +16,15 @@ def _lstm(inp: int, hidden: int, dtype=torch.float32, seed=0):
     return m, [m.weight_ih_l0, m.weight_hh_l0, m.bias_ih_l0, m.bias_hh_l0]
 
 
+def _same_grads(ref, out, inputs, **tol):
+    """The gradients of one random projection of ``ref`` and of ``out`` w.r.t. ``inputs`` agree."""
+    g = torch.randn_like(ref)
+    want = torch.autograd.grad((ref * g).sum(), inputs)
+    got = torch.autograd.grad((out * g).sum(), inputs)
+    for name, a, b in zip(("z", "w_ih", "w_hh", "b_ih", "b_hh"), want, got, strict=True):
+        torch.testing.assert_close(b, a, msg=lambda m, name=name: f"d/d{name}: {m}", **tol)
+
+
 @settings(max_examples=25, deadline=None)
 @given(rows=st.integers(1, 9), inp=st.integers(1, 7), hidden=st.integers(1, 6), steps=st.integers(1, 7),
        seed=st.integers(0, 2 ** 16))
@@ -26,9 +35,7 @@ def test_outputs_and_every_gradient_equal_nn_lstm(rows, inp, hidden, steps, seed
     out = const_input_lstm(z, *w, steps)
     assert out.shape == (rows, steps, hidden)
     torch.testing.assert_close(out, ref, rtol=1e-12, atol=1e-12)
-    g = torch.randn_like(ref)
-    for a, b in zip(torch.autograd.grad((ref * g).sum(), [z, *w]), torch.autograd.grad((out * g).sum(), [z, *w])):
-        torch.testing.assert_close(b, a, rtol=1e-10, atol=1e-12)
+    _same_grads(ref, out, [z, *w], rtol=1e-10, atol=1e-12)
 
 
 def test_float32_at_the_decoders_size_and_without_gradients():
@@ -37,9 +44,7 @@ def test_float32_at_the_decoders_size_and_without_gradients():
     ref = m(z[:, None].expand(-1, 12, -1))[0]
     out = const_input_lstm(z, *w, 12)
     torch.testing.assert_close(out, ref, rtol=1e-5, atol=1e-6)
-    g = torch.randn_like(ref)
-    for a, b in zip(torch.autograd.grad((ref * g).sum(), [z, *w]), torch.autograd.grad((out * g).sum(), [z, *w])):
-        torch.testing.assert_close(b, a, rtol=1e-4, atol=1e-5)
+    _same_grads(ref, out, [z, *w], rtol=1e-4, atol=1e-5)
     with torch.no_grad():
         torch.testing.assert_close(const_input_lstm(z, *w, 12), ref, rtol=1e-5, atol=1e-6)
 
@@ -64,8 +69,9 @@ def test_the_models_decoder_equals_its_nn_lstm_and_keeps_its_state_dict_keys():
                        future_steps=6, grid=(8, 8), backbone={"widths": [4, 8, 8]})
     model = MHAJAM(cfg)
     assert {"decoder.lstm.weight_ih_l0", "decoder.lstm.weight_hh_l0"} <= set(model.state_dict())
-    z = torch.randn(5, model.decoder.lstm.input_size, requires_grad=True)
-    out = model.decoder(z, 6)
-    ref = model.decoder.lstm(z[:, None].expand(-1, 6, -1))[0]
-    torch.testing.assert_close(out, ref, rtol=1e-5, atol=1e-6)
-    assert type(out.grad_fn).__name__ == "_ConstInputLSTMBackward"  # the CPU path, not nn.LSTM's
+    for rows, const in ((model.decoder.CONST_MIN_ROWS, True), (5, False)):  # few rows: the fused nn.LSTM
+        z = torch.randn(rows, model.decoder.lstm.input_size, requires_grad=True)
+        out = model.decoder(z, 6)
+        ref = model.decoder.lstm(z[:, None].expand(-1, 6, -1))[0]
+        torch.testing.assert_close(out, ref, rtol=1e-5, atol=1e-6)
+        assert (type(out.grad_fn).__name__ == "_ConstInputLSTMBackward") == const

@@ -117,14 +117,6 @@ def infer_call(name: str, cfg: dict, batch: dict, bf16: bool):
     return call
 
 
-def train_rate(name: str, cfg: dict, batch: dict, blocks: int, steps: int, bf16: bool) -> float:
-    return _median_rate(train_step(name, cfg, batch, bf16), len(batch["future"]), blocks, steps)
-
-
-def infer_ms(name: str, cfg: dict, batch: dict, blocks: int, steps: int, bf16: bool) -> float:
-    return 1000.0 / _median_rate(infer_call(name, cfg, batch, bf16), 1, blocks, steps)
-
-
 def decoder_ms(rows: int, train: bool, blocks: int, steps: int) -> tuple[float, float]:
     """(const_input_lstm, fused nn.LSTM) milliseconds per call of the decoder LSTM, same weights."""
     torch.manual_seed(0)

@@ -47,21 +47,15 @@ from training.train import train  # noqa: E402
 MODELS = {"mha-jam": ("mha-jam", {}), "mha-jam-mlp": ("mha-jam", MLP_DECODER), "mtp": ("mtp", {})}
 
 
-def measure(name: str, data: str, batches: int, rounds: int, blocks: int, bf16: bool, tmp: Path) -> dict:
-    """One model's medians over ``rounds`` of (bench block, one loop epoch): samples/s."""
+def measure(name: str, data: str, batches: int, blocks: int, bf16: bool, tmp: Path) -> dict[str, float]:
+    """One round for one model: a bench block, then one loop epoch (samples/s of each)."""
     model, over = MODELS[name]
-    step = train_step(model, over, synthetic_batch(32, 100, 100), bf16)
-    loops, benches = [], []
-    for r in range(rounds):
-        benches.append(_median_rate(step, 32, blocks, 3))
-        cfg = train_config("default", model, epochs=1, max_train_batches=batches, max_val_batches=1,
-                           bf16=bf16, model=over)
-        run = tmp / f"{name}-{r}"
-        train(data, model, cfg, run, progress=False)
-        rec = json.loads((run / "metrics.jsonl").read_text().splitlines()[-1])
-        loops.append(float(rec["train_samples_per_second"]))
-        shutil.rmtree(run, ignore_errors=True)
-    return {"loop": statistics.median(loops), "bench": statistics.median(benches), "loops": loops, "benches": benches}
+    bench = _median_rate(train_step(model, over, synthetic_batch(32, 100, 100), bf16), 32, blocks, 3)
+    cfg = train_config("default", model, epochs=1, max_train_batches=batches, max_val_batches=1, bf16=bf16,
+                       model=over)
+    train(data, model, cfg, tmp / name, progress=False)
+    rec = json.loads((tmp / name / "metrics.jsonl").read_text().splitlines()[-1])
+    return {"loop": float(rec["train_samples_per_second"]), "bench": bench}
 
 
 def main() -> None:
@@ -82,8 +76,7 @@ def main() -> None:
     tmp = Path(tempfile.mkdtemp(prefix="jam-loop-"))
     try:
         if args.only:
-            print(json.dumps(measure(args.only, args.data, args.batches, args.rounds, args.blocks,
-                                     args.bf16 == "1", tmp)))
+            print(json.dumps(measure(args.only, args.data, args.batches, args.blocks, args.bf16 == "1", tmp)))
             return
         bf16 = bool(probe_bf16()["use_bf16"])  # one decision for the loop and the bench, as the issue asks
         data = args.data
@@ -94,7 +87,7 @@ def main() -> None:
         for r in range(args.rounds):  # rounds of all models in turn: a slow spell falls on all of them
             for name in MODELS:
                 cmd = [sys.executable, __file__, "--only", name, "--data", str(data), "--batches", str(args.batches),
-                       "--rounds", "1", "--blocks", str(args.blocks), "--threads", str(args.threads),
+                       "--blocks", str(args.blocks), "--threads", str(args.threads),
                        "--bf16", str(int(bf16))]
                 proc = subprocess.run(cmd, capture_output=True, text=True)
                 if proc.returncode != 0:

@@ -42,16 +42,13 @@ MODELS=cv,oracle,mha-jam,mha-jam-offroad,mha-jam-mlp,mha-jam-offroad-mlp,mtp,mul
   --runs "$RUNS" --device "$DEVICE" --out "$OUT"
 .venv/bin/jam evaluate --data "$DATA" --split test_unseen --models "$MODELS" \
   --runs "$RUNS" --device "$DEVICE" --out "$OUT/test_unseen"
-for s in test test_unseen; do
-  o="$OUT/epochs12"; [ "$s" = test_unseen ] && o="$OUT/epochs12/test_unseen"
-  .venv/bin/jam evaluate --data "$DATA" --split "$s" --models "cv,$RUNS/mha-jam-offroad-mlp-12,$RUNS/mtp-12" \
-    --device "$DEVICE" --out "$o"
-done
-for s in test test_unseen; do
-  o="$OUT/default20"; [ "$s" = test_unseen ] && o="$OUT/default20/test_unseen"
-  .venv/bin/jam evaluate --data "$DATA" --split "$s" \
-    --models "cv,$RUNS/mha-jam-default,$RUNS/mha-jam-offroad-mlp-12,$RUNS/mtp-12" --device "$DEVICE" --out "$o"
-done
+# a second and third evaluation of the same instances: OUTDIR MODELS, on test and test_unseen
+eval_both() {
+  .venv/bin/jam evaluate --data "$DATA" --split test --models "$2" --device "$DEVICE" --out "$1"
+  .venv/bin/jam evaluate --data "$DATA" --split test_unseen --models "$2" --device "$DEVICE" --out "$1/test_unseen"
+}
+eval_both "$OUT/epochs12" "cv,$RUNS/mha-jam-offroad-mlp-12,$RUNS/mtp-12"
+eval_both "$OUT/default20" "cv,$RUNS/mha-jam-default,$RUNS/mha-jam-offroad-mlp-12,$RUNS/mtp-12"
 cp "$RUNS/mha-jam-default/metrics.jsonl" "$OUT/default20/train_mha-jam.jsonl"
 cp "$RUNS/mha-jam-offroad-mlp-12/metrics.jsonl" "$OUT/epochs12/train_mha-jam-offroad-mlp.jsonl"
 cp "$RUNS/mtp-12/metrics.jsonl" "$OUT/epochs12/train_mtp.jsonl"

@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # Reproduce results/nuscenes: MHA-JAM and the paper's baselines on the nuscenes preset (32,186 / 8,560 / 9,041
 # instances), Table I on test and on test_unseen (layouts never seen in training).
-# About 7 hours on 2 idle CPU cores (each MHA-JAM ~1 hour, ~45 min with the mlp decoder; the 12-epoch pair ~1.5 hours, the
-# 20-epoch default MHA-JAM ~1 hour);
+# About 8.5 hours on 2 idle CPU cores (each MHA-JAM ~1 hour, ~45 min with the mlp decoder; the 12-epoch pair ~1.5 hours, the
+# 20-epoch default MHA-JAM ~1 hour, MHA-JAM (off-road) ~1.3 hours);
 # pass a device to use a GPU: bash scripts/baselines.sh cuda
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -34,25 +34,32 @@ if [ ! -f "$RUNS/mtp-12/best.pt" ]; then
   .venv/bin/jam train --data "$DATA" --model mtp --set epochs=12 --out "$RUNS/mtp-12" --device "$DEVICE"
 fi
 # the default training config as it stands (20 epochs, cosine, patience 5): the paper's MHA-JAM (results/nuscenes/default20)
-if [ ! -f "$RUNS/mha-jam-default/best.pt" ]; then
-  .venv/bin/jam train --data "$DATA" --model mha-jam --out "$RUNS/mha-jam-default" --device "$DEVICE"
-fi
+# and MHA-JAM (off-road) (results/nuscenes/default20/offroad)
+for m in mha-jam mha-jam-offroad; do
+  if [ ! -f "$RUNS/$m-default/best.pt" ]; then
+    .venv/bin/jam train --data "$DATA" --model "$m" --out "$RUNS/$m-default" --device "$DEVICE"
+  fi
+done
 MODELS=cv,oracle,mha-jam,mha-jam-offroad,mha-jam-mlp,mha-jam-offroad-mlp,mtp,multipath,covernet
 .venv/bin/jam evaluate --data "$DATA" --split test --models "$MODELS" \
   --runs "$RUNS" --device "$DEVICE" --out "$OUT"
 .venv/bin/jam evaluate --data "$DATA" --split test_unseen --models "$MODELS" \
   --runs "$RUNS" --device "$DEVICE" --out "$OUT/test_unseen"
-# a second and third evaluation of the same instances: OUTDIR MODELS, on test and test_unseen
+# further evaluations of the same instances: OUTDIR MODELS, on test and test_unseen
 eval_both() {
   .venv/bin/jam evaluate --data "$DATA" --split test --models "$2" --device "$DEVICE" --out "$1"
   .venv/bin/jam evaluate --data "$DATA" --split test_unseen --models "$2" --device "$DEVICE" --out "$1/test_unseen"
 }
 eval_both "$OUT/epochs12" "cv,$RUNS/mha-jam-offroad-mlp-12,$RUNS/mtp-12"
 eval_both "$OUT/default20" "cv,$RUNS/mha-jam-default,$RUNS/mha-jam-offroad-mlp-12,$RUNS/mtp-12"
+eval_both "$OUT/default20/offroad" "cv,$RUNS/mha-jam-offroad-default"
 cp "$RUNS/mha-jam-default/metrics.jsonl" "$OUT/default20/train_mha-jam.jsonl"
+cp "$RUNS/mha-jam-offroad-default/metrics.jsonl" "$OUT/default20/train_mha-jam-offroad.jsonl"
 cp "$RUNS/mha-jam-offroad-mlp-12/metrics.jsonl" "$OUT/epochs12/train_mha-jam-offroad-mlp.jsonl"
 cp "$RUNS/mtp-12/metrics.jsonl" "$OUT/epochs12/train_mtp.jsonl"
 for m in mha-jam mha-jam-offroad mha-jam-mlp mha-jam-offroad-mlp mtp multipath covernet; do cp "$RUNS/$m/metrics.jsonl" "$OUT/train_$m.jsonl"; done
 .venv/bin/jam visualize --run "$RUNS/mha-jam" --data "$DATA" --out "$OUT/attention" --max-instances 2000
 .venv/bin/jam visualize --run "$RUNS/mha-jam-default" --data "$DATA" --out "$OUT/default20/attention" --max-instances 2000
+.venv/bin/jam visualize --run "$RUNS/mha-jam-offroad-default" --data "$DATA" --out "$OUT/default20/offroad/attention" \
+  --max-instances 2000
 .venv/bin/jam visualize --run "$RUNS/mha-jam-offroad-mlp-12" --data "$DATA" --out "$OUT/epochs12/attention" --max-instances 2000

@@ -1,0 +1,90 @@
+"""Pool the Table I reports of one ablation trained with several seeds: for each variant and metric,
+every seed's value, the mean and the sample standard deviation, and the variants ranked by mean.
+Writes a Markdown table and a JSON file.
+
+    python scripts/ablation_seeds.py OUT.md OUT.json SEED=REPORT.json [SEED=REPORT.json ...] \
+        [--models mha-jam,mha-m,mha-sam,mha-jah]
+
+Each REPORT.json is a ``table1.json`` of ``jam evaluate`` or the ``ablation.json`` of ``jam ablate``
+(its ``table1``); one seed may come in several reports (its variants evaluated apart), but two
+different rows of one variant for one seed are an error.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from training.datagen import _atomic_write_bytes  # noqa: E402
+
+METRICS = ("minADE_1", "minADE_5", "minADE_10", "missrate_5_2", "offroad_rate")
+
+
+def load(specs: list[str]) -> dict[int, dict[str, dict[str, float]]]:
+    """seed -> variant -> metrics, from ``SEED=PATH`` arguments."""
+    seeds: dict[int, dict[str, dict[str, float]]] = {}
+    for spec in specs:
+        seed, sep, path = spec.partition("=")
+        if not sep or not seed.strip().isdigit():
+            raise SystemExit(f"ablation_seeds: {spec!r} is not SEED=REPORT.json")
+        try:
+            rep = json.loads(Path(path).read_text())
+        except (OSError, json.JSONDecodeError) as e:
+            raise SystemExit(f"ablation_seeds: cannot read {path!r}: {e}") from e
+        table = rep.get("table1", rep)
+        got = seeds.setdefault(int(seed), {})
+        for name, metrics in table.items():
+            if name in got and got[name] != metrics:  # the same row twice (cv in each report) is fine
+                raise SystemExit(f"ablation_seeds: seed {seed} has two different {name!r} rows ({path})")
+            got[name] = metrics
+    return seeds
+
+
+def pool(seeds: dict[int, dict[str, dict[str, float]]], models: list[str]) -> dict:
+    out: dict = {"seeds": sorted(seeds), "metrics": list(METRICS), "models": {}, "ranking": {}}
+    for m in models:
+        have = [s for s in sorted(seeds) if m in seeds[s]]
+        if len(have) < 2:
+            raise SystemExit(f"ablation_seeds: {m!r} is in {len(have)} seed(s); pooling needs 2 or more")
+        out["models"][m] = {k: {"per_seed": {str(s): seeds[s][m][k] for s in have},
+                                "mean": statistics.mean(seeds[s][m][k] for s in have),
+                                "sd": statistics.stdev(seeds[s][m][k] for s in have)} for k in METRICS}
+    for k in METRICS:
+        out["ranking"][k] = sorted(models, key=lambda m: out["models"][m][k]["mean"])
+    return out
+
+
+def markdown(p: dict) -> str:
+    lines = ["| variant | seeds | " + " | ".join(p["metrics"]) + " |", "|---|---:|" + "---|" * len(p["metrics"])]
+    for m, d in p["models"].items():
+        cells = []
+        for k in p["metrics"]:
+            vals = " / ".join(f"{v:.2f}" for v in d[k]["per_seed"].values())
+            cells.append(f"{vals} (mean {d[k]['mean']:.2f}, sd {d[k]['sd']:.2f})")
+        n = len(next(iter(d.values()))["per_seed"])
+        lines.append(f"| {m} | {n} | " + " | ".join(cells) + " |")
+    lines += ["", "Ranked by mean, best first:", ""]
+    lines += [f"- {k}: " + ", ".join(r) for k, r in p["ranking"].items()]
+    return "\n".join(lines) + "\n"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("md", type=Path)
+    ap.add_argument("json", type=Path)
+    ap.add_argument("reports", nargs="+", help="SEED=REPORT.json")
+    ap.add_argument("--models", default="mha-jam,mha-m,mha-sam,mha-jah")
+    args = ap.parse_args()
+    p = pool(load(args.reports), [m for m in args.models.split(",") if m])
+    _atomic_write_bytes(args.json, (json.dumps(p, indent=2) + "\n").encode())
+    _atomic_write_bytes(args.md, markdown(p).encode())
+    print(markdown(p), end="")
+
+
+if __name__ == "__main__":
+    main()

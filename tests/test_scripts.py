@@ -1,0 +1,50 @@
+"""The reporting scripts under scripts/."""
+
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _script(name: str):
+    spec = importlib.util.spec_from_file_location(name, ROOT / "scripts" / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _row(x: float) -> dict[str, float]:
+    return {"minADE_1": x, "minADE_5": x, "minADE_10": x, "missrate_5_2": x / 10, "offroad_rate": x / 10}
+
+
+def test_ablation_seeds_pools_seeds_split_over_reports(tmp_path):
+    s = _script("ablation_seeds")
+    a = tmp_path / "ablation.json"  # jam ablate's report: rows under "table1"
+    a.write_text(json.dumps({"table1": {"cv": _row(6.0), "mha-jam": _row(1.0), "mha-m": _row(2.0)}}))
+    b1, b2 = tmp_path / "b1.json", tmp_path / "b2.json"  # seed 1, evaluated in two passes, cv in both
+    b1.write_text(json.dumps({"cv": _row(6.0), "mha-jam": _row(2.0)}))
+    b2.write_text(json.dumps({"cv": _row(6.0), "mha-m": _row(1.0)}))
+    p = s.pool(s.load([f"0={a}", f"1={b1}", f"1={b2}"]), ["mha-jam", "mha-m"])
+    assert p["models"]["mha-jam"]["minADE_5"]["per_seed"] == {"0": 1.0, "1": 2.0}
+    assert p["models"]["mha-jam"]["minADE_5"]["mean"] == pytest.approx(1.5)
+    assert p["models"]["mha-jam"]["minADE_5"]["sd"] == pytest.approx(2 ** -0.5)
+    assert p["ranking"]["minADE_5"] == ["mha-jam", "mha-m"]  # tied means keep the given order
+    assert "| mha-jam | 2 |" in s.markdown(p)
+
+
+def test_ablation_seeds_errors_name_the_input(tmp_path):
+    s = _script("ablation_seeds")
+    a, b = tmp_path / "a.json", tmp_path / "b.json"
+    a.write_text(json.dumps({"mha-jam": _row(1.0)}))
+    b.write_text(json.dumps({"mha-jam": _row(1.5)}))
+    with pytest.raises(SystemExit, match="two different 'mha-jam' rows"):
+        s.load([f"0={a}", f"0={b}"])
+    with pytest.raises(SystemExit, match="is not SEED=REPORT.json"):
+        s.load([str(a)])
+    with pytest.raises(SystemExit, match="cannot read"):
+        s.load([f"0={tmp_path / 'missing.json'}"])
+    with pytest.raises(SystemExit, match="'mha-jam' is in 1 seed"):
+        s.pool(s.load([f"0={a}"]), ["mha-jam"])

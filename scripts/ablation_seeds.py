@@ -39,6 +39,9 @@ def load(specs: list[str]) -> dict[int, dict[str, dict[str, float]]]:
         table = rep.get("table1", rep)
         got = seeds.setdefault(int(seed), {})
         for name, metrics in table.items():
+            missing = [k for k in METRICS if k not in metrics]
+            if missing:
+                raise SystemExit(f"ablation_seeds: {path!r}: row {name!r} has no {', '.join(missing)}")
             if name in got and got[name] != metrics:  # the same row twice (cv in each report) is fine
                 raise SystemExit(f"ablation_seeds: seed {seed} has two different {name!r} rows ({path})")
             got[name] = metrics
@@ -81,9 +84,10 @@ def main() -> None:
     ap.add_argument("--models", default="mha-jam,mha-m,mha-sam,mha-jah")
     args = ap.parse_args()
     p = pool(load(args.reports), [m for m in args.models.split(",") if m])
+    md = markdown(p)
     _atomic_write_bytes(args.json, (json.dumps(p, indent=2) + "\n").encode())
-    _atomic_write_bytes(args.md, markdown(p).encode())
-    print(markdown(p), end="")
+    _atomic_write_bytes(args.md, md.encode())
+    print(md, end="")
 
 
 if __name__ == "__main__":

@@ -26,12 +26,13 @@ def test_ablation_seeds_pools_seeds_split_over_reports(tmp_path):
     a.write_text(json.dumps({"table1": {"cv": _row(6.0), "mha-jam": _row(1.0), "mha-m": _row(2.0)}}))
     b1, b2 = tmp_path / "b1.json", tmp_path / "b2.json"  # seed 1, evaluated in two passes, cv in both
     b1.write_text(json.dumps({"cv": _row(6.0), "mha-jam": _row(2.0)}))
-    b2.write_text(json.dumps({"cv": _row(6.0), "mha-m": _row(1.0)}))
+    b2.write_text(json.dumps({"cv": _row(6.0), "mha-m": _row(0.5)}))
     p = s.pool(s.load([f"0={a}", f"1={b1}", f"1={b2}"]), ["mha-jam", "mha-m"])
     assert p["models"]["mha-jam"]["minADE_5"]["per_seed"] == {"0": 1.0, "1": 2.0}
     assert p["models"]["mha-jam"]["minADE_5"]["mean"] == pytest.approx(1.5)
     assert p["models"]["mha-jam"]["minADE_5"]["sd"] == pytest.approx(2 ** -0.5)
-    assert p["ranking"]["minADE_5"] == ["mha-jam", "mha-m"]  # tied means keep the given order
+    assert p["models"]["mha-m"]["minADE_5"]["mean"] == pytest.approx(1.25)
+    assert p["ranking"]["minADE_5"] == ["mha-m", "mha-jam"]  # by mean, not the order given
     assert "| mha-jam | 2 |" in s.markdown(p)
 
 
@@ -46,5 +47,9 @@ def test_ablation_seeds_errors_name_the_input(tmp_path):
         s.load([str(a)])
     with pytest.raises(SystemExit, match="cannot read"):
         s.load([f"0={tmp_path / 'missing.json'}"])
+    c = tmp_path / "c.json"
+    c.write_text(json.dumps({"mha-jam": {"minADE_1": 1.0}}))
+    with pytest.raises(SystemExit, match="row 'mha-jam' has no minADE_5"):
+        s.load([f"0={c}"])
     with pytest.raises(SystemExit, match="'mha-jam' is in 1 seed"):
         s.pool(s.load([f"0={a}"]), ["mha-jam"])

@@ -5,8 +5,8 @@
 A synthetic batch of 32 with the dataset's shapes (T = 5 history samples, 24 neighbour slots of which
 a random 0..24 are filled per sample, 12 future steps, 9-channel uint8 rasters, drivable distance
 map), as the training loop sees it (channels_last raster and model). Training = forward, loss,
-backward, gradient clipping, Adam step; inference = ``model(batch)`` of 16 targets in eval mode
-under ``no_grad``. Each figure is the median of ``--blocks`` blocks of ``--steps`` steps after a
+backward, gradient clipping, Adam step (``jam train``'s optimizer); inference = ``model(batch)`` of
+16 targets in eval mode under ``no_grad``. Each figure is the median of ``--blocks`` blocks of ``--steps`` steps after a
 warm-up, on ``--threads`` threads; the models compared are timed in interleaved blocks (MHA-JAM,
 MTP, MHA-JAM mlp, MHA-JAM, ...), so their ratios are side by side even on a noisy machine.
 
@@ -15,7 +15,9 @@ MTP, MHA-JAM mlp, MHA-JAM, ...), so their ratios are side by side even on a nois
 * decoder: the paper's LSTM decoder alone (128 inputs, 128 units, 12 steps) as the model runs it on
   the CPU (:func:`predictor.const_lstm.const_input_lstm`, ``decoder_const_*``) and as the fused
   ``nn.LSTM`` with the same weights (``decoder_fused_*``): forward and backward over B L = 512 rows
-  (a training batch), and forward without gradients over 256 rows (16 targets).
+  (a training batch), and forward without gradients over 256 rows (16 targets); and
+  ``decoder_sparse_train_ms_512_rows``, the backward that recomputes only the rows with a gradient,
+  given one row in 16 (MHA-JAM's training loss reaches the best of its 16 modes only).
 * paper: MHA-JAM's paper config (500x500 raster at 0.1 m/px, resized to 224x224, ResNet-50 cut
   after conv3_x: 28x28x512) vs MTP on the same trunk fed 224x224 directly (MTP has no resize; the
   resize is MHA-JAM's cost, counted in its figure).
@@ -41,6 +43,8 @@ import torch  # noqa: E402
 from predictor.const_lstm import const_input_lstm  # noqa: E402
 from predictor.mha_jam import probe_bf16  # noqa: E402
 from predictor.registry import build_model  # noqa: E402
+from training.config import TrainConfig  # noqa: E402
+from training.train import make_optimizer  # noqa: E402
 
 #: MHA-JAM's non-paper decoder, as in the mlp rows of results/nuscenes
 MLP_DECODER = {"decoder": "mlp", "decoder_hidden": 256}
@@ -85,10 +89,11 @@ def _median_rates(fns: dict, n_items: int, blocks: int, steps: int) -> dict[str,
 
 
 def train_step(name: str, cfg: dict, batch: dict, bf16: bool):
-    """One training step of a fresh model (forward, loss, backward, clipping, Adam), as a closure."""
+    """One training step of a fresh model (forward, loss, backward, clipping, Adam as ``jam train``
+    builds it), as a closure."""
     torch.manual_seed(0)
     model = build_model(name, cfg).to(memory_format=torch.channels_last).train()
-    opt = torch.optim.Adam(model.parameters(), lr=1e-4)
+    opt = make_optimizer(model, TrainConfig())
     amp = (lambda: torch.autocast("cpu", dtype=torch.bfloat16)) if bf16 else contextlib.nullcontext
 
     def step():
@@ -117,13 +122,17 @@ def infer_call(name: str, cfg: dict, batch: dict, bf16: bool):
     return call
 
 
-def decoder_ms(rows: int, train: bool, blocks: int, steps: int) -> tuple[float, float]:
-    """(const_input_lstm, fused nn.LSTM) milliseconds per call of the decoder LSTM, same weights."""
+def decoder_ms(rows: int, train: bool, blocks: int, steps: int) -> dict[str, float]:
+    """Milliseconds per call of the decoder LSTM, same weights: ``const`` (const_input_lstm),
+    ``fused`` (nn.LSTM) and, training, ``sparse`` (const_input_lstm with ``sparse_rows``, the
+    gradient on one row in 16: the best of L = 16 modes, as MHA-JAM's training loss)."""
     torch.manual_seed(0)
     lstm = torch.nn.LSTM(128, 128, batch_first=True)
     w = (lstm.weight_ih_l0, lstm.weight_hh_l0, lstm.bias_ih_l0, lstm.bias_hh_l0)
     z = torch.randn(rows, 128, requires_grad=train)
     g = torch.randn(rows, 12, 128)
+    g_best = torch.zeros_like(g)
+    g_best[::16] = g[::16]
     fns = {"const": lambda: const_input_lstm(z, *w, 12), "fused": lambda: lstm(z[:, None].expand(-1, 12, -1))[0]}
     calls = {}
     for k, fn in fns.items():
@@ -135,8 +144,10 @@ def decoder_ms(rows: int, train: bool, blocks: int, steps: int) -> tuple[float, 
                 with torch.no_grad():
                     fn()
         calls[k] = call
+    if train:
+        calls["sparse"] = lambda: (const_input_lstm(z, *w, 12, sparse_rows=True) * g_best).sum().backward()
     r = _median_rates(calls, 1, blocks, steps)
-    return 1000.0 / r["const"], 1000.0 / r["fused"]
+    return {k: 1000.0 / v for k, v in r.items()}
 
 
 def main() -> None:
@@ -173,10 +184,11 @@ def main() -> None:
     print(f"  mlp decoder: train {mtr_:.1f} samples/s ({mtr_ / mtr:.2f}x MTP), "
           f"infer {mit_:.1f} ms ({mit_ / mit:.2f}x MTP)")
     for key, rows, train in (("train_ms_512_rows", 512, True), ("infer_ms_256_rows", 256, False)):
-        res[f"decoder_const_{key}"], res[f"decoder_fused_{key}"] = decoder_ms(rows, train, args.blocks,
-                                                                              3 * args.steps)
+        for k, v in decoder_ms(rows, train, args.blocks, 3 * args.steps).items():
+            res[f"decoder_{k}_{key}"] = v
     print(f"  LSTM decoder alone: train 512 rows {res['decoder_const_train_ms_512_rows']:.1f} ms "
-          f"(fused nn.LSTM {res['decoder_fused_train_ms_512_rows']:.1f}), no-grad 256 rows "
+          f"(fused nn.LSTM {res['decoder_fused_train_ms_512_rows']:.1f}; gradient on 32 rows, row-sparse "
+          f"{res['decoder_sparse_train_ms_512_rows']:.1f}), no-grad 256 rows "
           f"{res['decoder_const_infer_ms_256_rows']:.1f} ms (fused {res['decoder_fused_infer_ms_256_rows']:.1f})")
     if args.no_paper:
         res["paper_train_samples_per_second"] = res["mtp_paper_train_samples_per_second"] = None

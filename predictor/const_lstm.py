@@ -57,6 +57,45 @@ def _run(z, w_ih, w_hh, b, steps: int, keep: bool):
     return hs, acts, cs, tcs
 
 
+def _backward(z, w_ih, w_hh, hs, acts, cs, tcs, dout, need_dz: bool):
+    """Gradients (dz, dW_ih, dW_hh, db) of the recurrence that :func:`_run` kept, given ``dout``
+    [R, steps, H]."""
+    F_, R, H = hs.shape
+    dH = dout.transpose(0, 1)  # [F, R, H]
+    dA = torch.empty_like(acts)  # d loss / d pre-activation, per step
+    other = acts.new_empty(R, 4, H)  # per step: what multiplies dc (i, f, g gates) or dh (o gate)
+    dh = dc = None
+    for t in range(F_ - 1, -1, -1):  # per-step work stays in cache ([R, 4H])
+        a = acts[t]
+        i, f, g, o = a[:, :H], a[:, H:2 * H], a[:, 2 * H:3 * H], a[:, 3 * H:]
+        tc = tcs[t]
+        dh = dH[t] if dh is None else dH[t] + dh
+        q = (1 - tc * tc).mul_(o)  # dc_t / dh_t through h_t = o tanh(c_t)
+        dc = dh * q if dc is None else torch.addcmul(dc, dh, q)
+        other[:, 0] = g
+        if t:
+            other[:, 1] = cs[t - 1]
+        else:
+            other[:, 1].zero_()
+        other[:, 2] = i
+        other[:, 3] = tc
+        d = dA[t].view(R, 4, H)
+        torch.mul(a, 1 - a, out=dA[t])  # sigmoid' of the i, f, o gates
+        d[:, 2] = 1 - g * g  # tanh' of the cell gate
+        d.mul_(other)
+        d[:, :3].mul_(dc[:, None])
+        d[:, 3].mul_(dh)
+        if t:
+            dc = dc * f
+            dh = dA[t] @ w_hh
+    dxp = dA.sum(0)  # [R, 4H]: the input projection is shared by all steps
+    db = dxp.sum(0)
+    dz = dxp @ w_ih if need_dz else None
+    dw_ih = dxp.t() @ z
+    dw_hh = dA[1:].reshape(-1, 4 * H).t() @ hs[:-1].reshape(-1, H)  # h_{-1} = 0
+    return dz, dw_ih, dw_hh, db
+
+
 class _ConstInputLSTM(torch.autograd.Function):
     @staticmethod
     def forward(ctx, z, w_ih, w_hh, b_ih, b_hh, steps):
@@ -67,52 +106,71 @@ class _ConstInputLSTM(torch.autograd.Function):
     @staticmethod
     def backward(ctx, dout):
         z, w_ih, w_hh, hs, acts, cs, tcs = ctx.saved_tensors
-        F_, R, H = hs.shape
-        dH = dout.transpose(0, 1)  # [F, R, H]
-        dA = torch.empty_like(acts)  # d loss / d pre-activation, per step
-        other = acts.new_empty(R, 4, H)  # per step: what multiplies dc (i, f, g gates) or dh (o gate)
-        dh = dc = None
-        for t in range(F_ - 1, -1, -1):  # per-step work stays in cache ([R, 4H])
-            a = acts[t]
-            i, f, g, o = a[:, :H], a[:, H:2 * H], a[:, 2 * H:3 * H], a[:, 3 * H:]
-            tc = tcs[t]
-            dh = dH[t] if dh is None else dH[t] + dh
-            q = (1 - tc * tc).mul_(o)  # dc_t / dh_t through h_t = o tanh(c_t)
-            dc = dh * q if dc is None else torch.addcmul(dc, dh, q)
-            other[:, 0] = g
-            if t:
-                other[:, 1] = cs[t - 1]
-            else:
-                other[:, 1].zero_()
-            other[:, 2] = i
-            other[:, 3] = tc
-            d = dA[t].view(R, 4, H)
-            torch.mul(a, 1 - a, out=dA[t])  # sigmoid' of the i, f, o gates
-            d[:, 2] = 1 - g * g  # tanh' of the cell gate
-            d.mul_(other)
-            d[:, :3].mul_(dc[:, None])
-            d[:, 3].mul_(dh)
-            if t:
-                dc = dc * f
-                dh = dA[t] @ w_hh
-        dxp = dA.sum(0)  # [R, 4H]: the input projection is shared by all steps
-        db = dxp.sum(0)
-        dz = dxp @ w_ih if ctx.needs_input_grad[0] else None
-        dw_ih = dxp.t() @ z
-        dw_hh = dA[1:].reshape(-1, 4 * H).t() @ hs[:-1].reshape(-1, H)  # h_{-1} = 0
+        dz, dw_ih, dw_hh, db = _backward(z, w_ih, w_hh, hs, acts, cs, tcs, dout, ctx.needs_input_grad[0])
         return dz, dw_ih, dw_hh, db, db, None
 
 
+class _ConstInputLSTMRowRecompute(torch.autograd.Function):
+    """The same function; the forward keeps nothing but its inputs, and the backward recomputes the
+    recurrence for the rows whose output gradient is not all zero, and back-propagates those only.
+    Exact: a row of zero output gradient adds exactly zero to every gradient. For a loss that
+    reaches few rows (MHA-JAM's L_reg trains only the best of the L modes, L_cl reads no
+    trajectory), that is one no-gradient pass over all rows plus a training pass over a 1/L share
+    of them, instead of a training pass over all."""
+
+    @staticmethod
+    def forward(ctx, z, w_ih, w_hh, b_ih, b_hh, steps):
+        hs = _run(z, w_ih, w_hh, b_ih + b_hh, steps, keep=False)[0]
+        ctx.save_for_backward(z, w_ih, w_hh, b_ih, b_hh)
+        ctx.steps = steps
+        return hs.transpose(0, 1)
+
+    #: below this many rows the recompute runs as PyTorch's fused LSTM under autograd (its one call
+    #: beats this module's ~30 small ops per step there; on 2 threads, forward and backward of 32
+    #: rows: 4.2 against 6.3 ms, of 64: 7.7 against 8.8; on 1 thread they cross near 40 rows)
+    FUSED_BELOW = 48
+
+    @staticmethod
+    def backward(ctx, dout):
+        z, w_ih, w_hh, b_ih, b_hh = ctx.saved_tensors
+        rows = dout.reshape(dout.shape[0], -1).ne(0).any(1).nonzero().squeeze(1)
+        zr, dr = z.index_select(0, rows), dout.index_select(0, rows)
+        need_dz = ctx.needs_input_grad[0]
+        if 0 < rows.numel() < _ConstInputLSTMRowRecompute.FUSED_BELOW:
+            with torch.enable_grad():
+                leaves = [zr.detach().requires_grad_(need_dz)] + [w.detach().requires_grad_() for w in
+                                                                   (w_ih, w_hh, b_ih, b_hh)]
+                R, H = zr.shape[0], w_hh.shape[1]
+                h0 = zr.new_zeros(1, R, H)
+                out = torch.lstm(leaves[0][:, None].expand(-1, ctx.steps, -1), (h0, h0), leaves[1:], True, 1, 0.0,
+                                 True, False, True)[0]
+                grads = torch.autograd.grad(out, leaves if need_dz else leaves[1:], dr)
+            dzr = grads[0] if need_dz else None
+            dw_ih, dw_hh, db_ih, db_hh = grads[-4:]
+        else:
+            hs, acts, cs, tcs = _run(zr, w_ih, w_hh, b_ih + b_hh, ctx.steps, keep=True)
+            dzr, dw_ih, dw_hh, db_ih = _backward(zr, w_ih, w_hh, hs, acts, cs, tcs, dr, need_dz)
+            db_hh = db_ih
+        dz = z.new_zeros(z.shape).index_copy_(0, rows, dzr) if dzr is not None else None
+        return dz, dw_ih, dw_hh, db_ih, db_hh, None
+
+
 def const_input_lstm(z: torch.Tensor, w_ih: torch.Tensor, w_hh: torch.Tensor, b_ih: torch.Tensor,
-                     b_hh: torch.Tensor, steps: int) -> torch.Tensor:
+                     b_hh: torch.Tensor, steps: int, sparse_rows: bool = False) -> torch.Tensor:
     """Hidden states [R, steps, H] of a one-layer LSTM (PyTorch's gate order and equations, zero
     initial state) fed ``z`` [R, I] at every one of ``steps`` steps: equal to
     ``nn.LSTM(I, H, batch_first=True)(z[:, None].expand(-1, steps, -1))[0]`` with the same weights,
-    to float rounding. Differentiable in ``z`` and all weights (first order)."""
+    to float rounding. Differentiable in ``z`` and all weights (first order).
+
+    ``sparse_rows``: the same values and gradients, computed for a loss whose gradient reaches few
+    rows: the forward keeps no activations and the backward recomputes only the rows with a
+    nonzero output gradient (:class:`_ConstInputLSTMRowRecompute`). Faster when few rows get a
+    gradient, slower (one extra forward) when all do."""
     if steps < 1:
         raise ValueError(f"const_input_lstm: steps must be >= 1, got {steps}")
     if z.dim() != 2 or z.shape[1] != w_ih.shape[1]:
         raise ValueError(f"const_input_lstm: z must be [rows, {w_ih.shape[1]}], got {tuple(z.shape)}")
     if torch.is_grad_enabled() and any(t.requires_grad for t in (z, w_ih, w_hh, b_ih, b_hh)):
-        return _ConstInputLSTM.apply(z, w_ih, w_hh, b_ih, b_hh, steps)
+        fn = _ConstInputLSTMRowRecompute if sparse_rows else _ConstInputLSTM
+        return fn.apply(z, w_ih, w_hh, b_ih, b_hh, steps)
     return _run(z, w_ih, w_hh, b_ih + b_hh, steps, keep=False)[0].transpose(0, 1)

@@ -26,7 +26,9 @@ cells, L modes, F future steps):
    deterministic, and it keeps the representation linear in each agent; "last" would depend on the
    neighbour order). Concatenated with the map features along channels: the joint representation
    [B, S, 64 + C_m], kept as cells x channels (channels-last: the CNN's channels_last output
-   flattens to it without a copy; the concatenation itself is never materialised, see 4).
+   flattens to it without a copy; the concatenation itself is never materialised, see 4). The social
+   block is held sparse (:class:`SparseCells`: the K counted neighbours' states and their cells),
+   since at most 24 of the 784 cells of a sample hold an agent.
 4. **Attention** (:class:`GridAttention`): L heads, d = 64. Query ``Q_l = theta_l(h_T)``; keys and
    values are 1x1 convolutions of the joint tensor (a 1x1 convolution is a per-cell linear map, held
    as ``nn.Linear`` over the channels); ``alpha_l = softmax_cells(Q_l K_l / sqrt d)``; ``A_l = sum
@@ -84,7 +86,7 @@ from .losses import BEST_MODES, best_mode_losses, gaussian_params, offroad_dista
 
 __all__ = ["MHAJAMConfig", "MHAAConfig", "MHAMConfig", "MHASAMConfig", "MHAJAHConfig",
            "MHAJAMOffroadConfig", "MHAJAM", "GridAttention", "VARIANTS", "PAPER_OVERRIDES", "probe_bf16",
-           "social_tensor", "resample_to_grid", "resampling_matrix"]
+           "social_tensor", "SparseCells", "resample_to_grid", "resampling_matrix"]
 
 _CONTEXTS = ("joint", "agents", "map", "separate")
 _DECODERS = ("lstm", "mlp")
@@ -296,12 +298,41 @@ class MHAJAMOffroadConfig(MHAJAMConfig):
 
 
 # ------------------------------------------------------------------------------------------------
+class SparseCells:
+    """A channel block that is zero except at a few cells: ``values`` [K, C] of K agents, agent k in
+    sample ``batch[k]`` at flat cell ``cell[k]`` (row-major, 0..S-1) of ``size`` samples x ``cells``
+    cells; agents sharing a cell are summed. The social tensor as it is held for the attention:
+    only the K agents' rows are touched, never the [B, S, C] tensor of mostly empty cells
+    (:meth:`dense` builds that one, for :meth:`GridAttention.reference` and the tests)."""
+
+    __slots__ = ("values", "batch", "cell", "size", "cells")
+
+    def __init__(self, values: torch.Tensor, batch: torch.Tensor, cell: torch.Tensor, size: int, cells: int):
+        if values.dim() != 2 or batch.shape != (values.shape[0],) or cell.shape != (values.shape[0],):
+            raise ValueError(f"SparseCells: values must be [K, C] with batch and cell [K], got {tuple(values.shape)}, "
+                             f"{tuple(batch.shape)}, {tuple(cell.shape)}")
+        self.values, self.batch, self.cell, self.size, self.cells = values, batch, cell, int(size), int(cells)
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        return (self.size, self.cells, self.values.shape[1])
+
+    def to(self, dtype: torch.dtype) -> SparseCells:
+        return SparseCells(self.values.to(dtype), self.batch, self.cell, self.size, self.cells)
+
+    def dense(self) -> torch.Tensor:
+        """[size, cells, C] (empty cells 0)."""
+        out = self.values.new_zeros(self.size * self.cells, self.values.shape[1])
+        out.index_add_(0, self.batch * self.cells + self.cell, self.values)
+        return out.view(self.size, self.cells, -1)
+
+
 class GridAttention(nn.Module):
     """L-head attention of one query vector over S cells whose channels come in blocks.
 
-    ``forward(query [B, Dq], blocks [[B, S, C_i], ...]) -> (A [B, L, d], alpha [B, L, S])``, where
-    the blocks are the channel groups of one representation (joint: social and map). Keys and values
-    are per-cell linear maps (1x1 convolutions) of the concatenated channels."""
+    ``forward(query [B, Dq], blocks [[B, S, C_i] or SparseCells, ...]) -> (A [B, L, d], alpha [B, L, S])``,
+    where the blocks are the channel groups of one representation (joint: social and map). Keys and
+    values are per-cell linear maps (1x1 convolutions) of the concatenated channels."""
 
     def __init__(self, query_dim: int, channels: int, heads: int, head_dim: int):
         super().__init__()
@@ -312,48 +343,76 @@ class GridAttention(nn.Module):
         self.key = nn.Linear(channels, heads * head_dim, bias=False)
         self.value = nn.Linear(channels, heads * head_dim)
 
-    def forward(self, query: torch.Tensor, blocks: list[torch.Tensor],
+    def forward(self, query: torch.Tensor, blocks: list[torch.Tensor | SparseCells],
                 resamplers: list[torch.Tensor | None] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """``resamplers[i]``: None, or a fixed linear map ``U_i`` [S, S_i] taking block i from its own
         S_i cells to the S grid cells (the map's resampling, :func:`resampling_matrix`): the block's
         features on the grid are ``U_i F_i``, and since logits and weighted sums are linear in the
         features, ``u . (U F)_s = (U (F u))_s`` and ``sum_s alpha_s (U F)_s = (U^T alpha) . F``:
-        the attention runs on the S_i coarse cells, the resampled tensor is never built."""
+        the attention runs on the S_i coarse cells, the resampled tensor is never built. A
+        :class:`SparseCells` block (the social tensor) is zero outside its agents' cells, so its
+        logits are ``u . h_k`` scattered into the agents' cells (0 elsewhere) and its weighted sum
+        is ``sum_k alpha_{cell_k} h_k``: K agents' rows instead of S cells."""
         L, d, C = self.heads, self.head_dim, self.channels
         B = query.shape[0]
         if sum(b.shape[-1] for b in blocks) != C:
             raise ValueError(f"GridAttention: blocks have {[b.shape[-1] for b in blocks]} channels, expected {C}")
         res = resamplers or [None] * len(blocks)
+        for blk, U in zip(blocks, res, strict=True):
+            if isinstance(blk, SparseCells) and U is not None:
+                raise ValueError("GridAttention: a SparseCells block is on the grid already (no resampler)")
         q = self.query(query).view(B, L, d)
         # u_l = W_k,l^T q_l / sqrt(d): one channel vector per head
         u = torch.matmul(q.transpose(0, 1), self.key.weight.view(L, d, C)).transpose(0, 1) * (d ** -0.5)  # [B,L,C]
-        logits, c0 = None, 0
-        for blk, U in zip(blocks, res, strict=True):
-            c1 = c0 + blk.shape[-1]
+        spans, c0 = [], 0
+        for blk in blocks:
+            spans.append((c0, c0 + blk.shape[-1]))
+            c0 += blk.shape[-1]
+        logits = None
+        for blk, U, (c0, c1) in zip(blocks, res, spans, strict=True):
+            if isinstance(blk, SparseCells):
+                continue
             part = torch.matmul(u[..., c0:c1].to(blk.dtype), blk.transpose(1, 2))  # [B, L, S_i]
             if U is not None:
                 part = torch.matmul(part, U.t().to(part.dtype))  # [B, L, S]
             logits = part if logits is None else logits + part.to(logits.dtype)
-            c0 = c1
+        for blk, (c0, c1) in zip(blocks, spans, strict=True):
+            if not isinstance(blk, SparseCells):
+                continue
+            v = blk.values
+            lk = torch.bmm(u[blk.batch, :, c0:c1].to(v.dtype), v[:, :, None])[..., 0]  # [K, L]: u_l . h_k
+            if logits is None:
+                logits = v.new_zeros(B, L, blk.cells)
+            # scattered into the agents' cells (accumulate: agents sharing a cell add up)
+            logits = logits.transpose(1, 2).index_put((blk.batch, blk.cell), lk.to(logits.dtype),
+                                                      accumulate=True).transpose(1, 2)
         alpha = (logits if logits.dtype in (torch.float32, torch.float64) else logits.float()).softmax(-1)
         gs = []
         for blk, U in zip(blocks, res, strict=True):
+            if isinstance(blk, SparseCells):
+                v = blk.values
+                ak = alpha.transpose(1, 2)[blk.batch, blk.cell].to(v.dtype)  # [K, L]: each agent's cell's weight
+                gs.append(v.new_zeros(B, L, v.shape[1]).index_add(0, blk.batch, ak[:, :, None] * v[:, None, :]))
+                continue
             a = alpha if U is None else torch.matmul(alpha, U.to(alpha.dtype))  # [B, L, S_i]
             gs.append(torch.matmul(a.to(blk.dtype), blk))  # [B, L, C_i]: sum_s alpha_l,s F_s
-        g = torch.cat(gs, -1) if len(gs) > 1 else gs[0]
+        dt = gs[0].dtype
+        g = torch.cat([x.to(dt) for x in gs], -1) if len(gs) > 1 else gs[0]
         # A_l = W_v,l (sum_s alpha_l,s F_s) + b_v,l   (alpha sums to 1 over the cells)
         wv = self.value.weight.view(L, d, C)
         out = torch.matmul(g.transpose(0, 1), wv.transpose(1, 2).to(g.dtype)).transpose(0, 1)  # [B, L, d]
         return out + self.value.bias.view(L, d).to(out.dtype), alpha
 
-    def reference(self, query: torch.Tensor, blocks: list[torch.Tensor],
+    def reference(self, query: torch.Tensor, blocks: list[torch.Tensor | SparseCells],
                   resamplers: list[torch.Tensor | None] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-        """The paper's formulation, literally: the joint tensor F (resampled blocks concatenated),
-        K_l = phi_l(F), V_l = rho_l(F) for every cell, alpha_l = softmax(Q_l K_l^T / sqrt d)."""
+        """The paper's formulation, literally: the joint tensor F (resampled blocks concatenated,
+        sparse ones made dense), K_l = phi_l(F), V_l = rho_l(F) for every cell, alpha_l =
+        softmax(Q_l K_l^T / sqrt d)."""
         L, d = self.heads, self.head_dim
         res = resamplers or [None] * len(blocks)
+        dense = [b.dense() if isinstance(b, SparseCells) else b for b in blocks]
         Fj = torch.cat([b if U is None else torch.matmul(U.to(b.dtype), b)
-                        for b, U in zip(blocks, res, strict=True)], -1)
+                        for b, U in zip(dense, res, strict=True)], -1)
         B, S, _ = Fj.shape
         Q = self.query(query).view(B, L, d)
         K = self.key(Fj).view(B, S, L, d)
@@ -441,12 +500,15 @@ class _Decoder(nn.Module):
         super().__init__()
         self.lstm = nn.LSTM(inp, hidden, batch_first=True)
 
-    def forward(self, z: torch.Tensor, steps: int) -> torch.Tensor:
-        """[R, inp] -> hidden states [R, steps, H]."""
+    def forward(self, z: torch.Tensor, steps: int, sparse_rows: bool = False) -> torch.Tensor:
+        """[R, inp] -> hidden states [R, steps, H]. ``sparse_rows``: the loss will reach few rows
+        (on the constant-input path the backward then recomputes only those rows; the values and
+        gradients are the same either way)."""
         m = self.lstm
         if (z.device.type == "cpu" and z.shape[0] >= self.CONST_MIN_ROWS and z.dtype == m.weight_ih_l0.dtype
                 and not torch.is_autocast_enabled("cpu")):
-            return const_input_lstm(z, m.weight_ih_l0, m.weight_hh_l0, m.bias_ih_l0, m.bias_hh_l0, steps)
+            return const_input_lstm(z, m.weight_ih_l0, m.weight_hh_l0, m.bias_ih_l0, m.bias_hh_l0, steps,
+                                    sparse_rows=sparse_rows)
         return m(z[:, None].expand(-1, steps, -1))[0]
 
 
@@ -494,8 +556,9 @@ class MHAJAM(nn.Module):
             self.register_buffer("trained_steps", torch.zeros((), dtype=torch.long))
 
     # --------------------------------------------------------------------------------------------
-    def _agents(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """Target encoding [B, Ch] and (when the variant uses agents) the social tensor [B, S, Ch]."""
+    def _agents(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, SparseCells | None]:
+        """Target encoding [B, Ch] and (when the variant uses agents) the social tensor [B, S, Ch],
+        held as :class:`SparseCells` (the counted neighbours' states at their cells)."""
         c = self.config
         wdt = self.encoder.embed.weight.dtype
         hist = batch["history"].to(wdt)
@@ -514,7 +577,8 @@ class MHAJAM(nn.Module):
         x = torch.cat((hist, nb[bi, ni].to(wdt)), 0)  # target rows first, then the counted neighbours
         m = torch.cat((torch.ones(B, T, dtype=torch.bool, device=hist.device), nmask[bi, ni]), 0)
         h = self.encoder(x, m)
-        soc = social_tensor(h[B:], bi, cell[bi, ni], B, c.grid)
+        ci = cell[bi, ni]
+        soc = SparseCells(h[B:], bi, ci[:, 0] * N + ci[:, 1], B, M * N)  # the social tensor, agents' rows only
         return h[:B], soc
 
     def _map(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor | None]:
@@ -582,7 +646,10 @@ class MHAJAM(nn.Module):
                 out[k] = out[k].gather(1, idx[..., None, None].expand(-1, -1, M, N))
             L = int(top)
         if c.decoder == "lstm":
-            raw = self.out(self.decoder(z.reshape(B * L, -1), c.future_steps))  # [B L, F, 5]
+            # without the off-road term the loss's gradient reaches one mode per sample (L_reg is the
+            # min over modes, L_cl reads only the logits): the decoder back-propagates those rows only
+            sparse = self.training and top is None and c.offroad_weight == 0
+            raw = self.out(self.decoder(z.reshape(B * L, -1), c.future_steps, sparse))  # [B L, F, 5]
         else:
             raw = self.decoder(z.reshape(B * L, -1)).view(B * L, c.future_steps, 5)
         gauss = gaussian_params(raw, c.sigma_min, c.rho_limit,

@@ -49,6 +49,32 @@ def test_float32_at_the_decoders_size_and_without_gradients():
         torch.testing.assert_close(const_input_lstm(z, *w, 12), ref, rtol=1e-5, atol=1e-6)
 
 
+@pytest.mark.parametrize("rows_with_grad", [0, 3, 40, 60, 64])
+def test_sparse_rows_gives_the_same_values_and_gradients(rows_with_grad):
+    """``sparse_rows``: the forward keeps nothing and the backward recomputes only the rows with a
+    nonzero output gradient (through the fused LSTM below FUSED_BELOW rows, this module's recurrence
+    above): the values and every gradient equal the full backward's, for none, few, many or all of
+    the rows."""
+    m, w = _lstm(6, 5, torch.float64)
+    z = torch.randn(64, 6, dtype=torch.float64, requires_grad=True)
+    g = torch.zeros(64, 4, 5, dtype=torch.float64)
+    rows = torch.randperm(64)[:rows_with_grad]
+    g[rows] = torch.randn(rows_with_grad, 4, 5, dtype=torch.float64)
+    ref = const_input_lstm(z, *w, 4)
+    out = const_input_lstm(z, *w, 4, sparse_rows=True)
+    assert type(out.grad_fn).__name__ == "_ConstInputLSTMRowRecomputeBackward"
+    torch.testing.assert_close(out, ref, rtol=0, atol=0)
+    want = torch.autograd.grad((ref * g).sum(), [z, *w])
+    got = torch.autograd.grad((out * g).sum(), [z, *w])
+    for name, a, b in zip(("z", "w_ih", "w_hh", "b_ih", "b_hh"), want, got, strict=True):
+        torch.testing.assert_close(b, a, rtol=1e-10, atol=1e-12, msg=lambda s, name=name: f"d/d{name}: {s}")
+    # z without gradient: only the weights'
+    out = const_input_lstm(z.detach(), *w, 4, sparse_rows=True)
+    got = torch.autograd.grad((out * g).sum(), w)
+    for a, b in zip(want[1:], got, strict=True):
+        torch.testing.assert_close(b, a, rtol=1e-10, atol=1e-12)
+
+
 def test_gradcheck():
     torch.manual_seed(1)
     args = [torch.randn(3, 4, dtype=torch.float64, requires_grad=True)]

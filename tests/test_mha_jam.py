@@ -13,6 +13,7 @@ from predictor.mha_jam import (
     VARIANTS,
     GridAttention,
     MHAJAMConfig,
+    SparseCells,
     probe_bf16,
     resample_to_grid,
     resampling_matrix,
@@ -282,6 +283,90 @@ def test_fast_attention_equals_the_papers_formulation_fp64():
         o2 = m(b)
     torch.testing.assert_close(o1["gauss"], o2["gauss"], atol=1e-12, rtol=1e-12)
     torch.testing.assert_close(o1["attention"], o2["attention"], atol=1e-12, rtol=1e-12)
+
+
+def test_sparse_social_block_equals_the_dense_social_tensor_fp64():
+    """The social tensor held as SparseCells (agents' rows only) gives the attention, its weights and
+    every gradient of the dense [B, S, C] tensor: with agents sharing a cell, a sample with no agent,
+    beside a dense map block on coarse cells (resampled), and alone (MHA-A)."""
+    torch.manual_seed(0)
+    B, S, C, Cm = 3, 16, 5, 7
+    vals = torch.randn(6, C, dtype=torch.float64, requires_grad=True)
+    bi = torch.tensor([0, 0, 0, 2, 2, 2])  # sample 1 has no agent
+    cell = torch.tensor([3, 3, 15, 0, 7, 7])  # two pairs share a cell
+    sp = SparseCells(vals, bi, cell, B, S)
+    dense = sp.dense()
+    torch.testing.assert_close(dense[0, 3], vals[0] + vals[1])
+    assert float(dense[1].detach().abs().sum()) == 0.0
+    fmap = torch.randn(B, 4, Cm, dtype=torch.float64, requires_grad=True)  # 2x2 map cells -> 4x4 grid
+    U = resampling_matrix((2, 2), (4, 4), torch.float64)
+    q = torch.randn(B, 6, dtype=torch.float64)
+    for blocks, res, channels in (([sp], None, C), ([sp, fmap], [None, U], C + Cm), ([fmap, sp], [U, None], C + Cm)):
+        att = GridAttention(6, channels, heads=3, head_dim=4).double()
+        a1, w1 = att(q, blocks, res)
+        dblocks = [b.dense() if isinstance(b, SparseCells) else b for b in blocks]
+        a2, w2 = att(q, dblocks, res)
+        a3, w3 = att.reference(q, blocks, res)
+        for a, w in ((a2, w2), (a3, w3)):
+            torch.testing.assert_close(a1, a, atol=1e-12, rtol=1e-12)
+            torch.testing.assert_close(w1, w, atol=1e-12, rtol=1e-12)
+        ins = [vals, fmap, *att.parameters()] if len(blocks) > 1 else [vals, *att.parameters()]
+        g1 = torch.autograd.grad((a1.square().sum() + w1.square().sum()), ins)
+        g2 = torch.autograd.grad((a2.square().sum() + w2.square().sum()), ins)
+        for x, y in zip(g1, g2, strict=True):
+            torch.testing.assert_close(x, y, atol=1e-10, rtol=1e-10)
+    # no agent at all: the social logits are 0 in every cell (uniform attention for MHA-A)
+    empty = SparseCells(vals[:0], bi[:0], cell[:0], B, S)
+    att = GridAttention(6, C, heads=3, head_dim=4).double()
+    a, w = att(q, [empty])
+    torch.testing.assert_close(w, torch.full((B, 3, S), 1.0 / S, dtype=torch.float64))
+    torch.testing.assert_close(a, att.value.bias.view(3, 4).expand(B, -1, -1))
+    with pytest.raises(ValueError, match="SparseCells"):
+        SparseCells(vals, bi[:3], cell, B, S)
+    with pytest.raises(ValueError, match="resampler"):
+        att(q, [sp], [U])
+
+
+@pytest.mark.parametrize("name", ["mha-jam", "mha-jah", "mha-jam-offroad"])
+def test_training_gradients_equal_with_and_without_the_row_sparse_decoder(name):
+    """In training without the off-road term the decoder back-propagates only the rows the loss
+    reaches (the best mode of each sample): the loss and every parameter's gradient equal the full
+    backward's. With it (mha-jam-offroad) every row is trained, and the gradients match too."""
+    import predictor.mha_jam as mj
+
+    m = small(name, modes=8).double().train()  # B L = 48 rows: the constant-input decoder runs
+    b = {k: (v.double() if v.is_floating_point() else v) for k, v in batch(B=6).items()}
+    b["raster"] = b["raster"].double() / 255
+    # batch norm in train mode updates its running statistics on every forward: the same start
+    state = {k: v.clone() for k, v in m.state_dict().items()}
+
+    def grads(sparse_ok: bool):
+        m.load_state_dict(state)
+        calls = []
+        orig = mj.const_input_lstm
+
+        def spy(*a, sparse_rows=False, **k):
+            calls.append(sparse_rows)
+            return orig(*a, sparse_rows=sparse_rows and sparse_ok, **k)
+
+        mj.const_input_lstm = spy
+        try:
+            out = m(b)
+            t = m.loss(out, b)
+            g = torch.autograd.grad(t["loss"], [p for p in m.parameters()], allow_unused=True)
+        finally:
+            mj.const_input_lstm = orig
+        return t["loss"].detach(), g, calls
+
+    l1, g1, calls = grads(True)
+    l2, g2, _ = grads(False)
+    assert calls == [name != "mha-jam-offroad"]  # the decoder asked for the row-sparse backward
+    torch.testing.assert_close(l1, l2, atol=1e-12, rtol=1e-12)
+    for p_name, x, y in zip([n for n, _ in m.named_parameters()], g1, g2, strict=True):
+        if x is None or y is None:
+            assert x is None and y is None, p_name
+            continue
+        torch.testing.assert_close(x, y, atol=1e-10, rtol=1e-9, msg=lambda s, p_name=p_name: f"{p_name}: {s}")
 
 
 def test_encoder_skips_invalid_steps():

@@ -35,7 +35,9 @@ def _run(z, w_ih, w_hh, b, steps: int, keep: bool):
     scale = _gate_scale(H, z.dtype, z.device)
     xp = torch.addmm(b * scale, z, (w_ih * scale[:, None]).t())  # [R, 4H], the input side, once
     whh_t = (w_hh * scale[:, None]).t()
-    hs = z.new_empty(steps, R, H)
+    # without ``keep`` the states are written batch-major, [R, steps, H] (returned as its [steps, R, H]
+    # transpose like the other case), so the caller's [R, steps, H] needs no copy
+    hs = z.new_empty(steps, R, H) if keep else z.new_empty(R, steps, H).transpose(0, 1)
     acts = z.new_empty(steps, R, 4 * H) if keep else None  # i, f, g, o after their nonlinearity
     cs = z.new_empty(steps, R, H) if keep else None  # c_t
     tcs = z.new_empty(steps, R, H) if keep else None  # tanh(c_t)
@@ -133,7 +135,7 @@ class _ConstInputLSTMRowRecompute(torch.autograd.Function):
     @staticmethod
     def backward(ctx, dout):
         z, w_ih, w_hh, b_ih, b_hh = ctx.saved_tensors
-        rows = dout.reshape(dout.shape[0], -1).ne(0).any(1).nonzero().squeeze(1)
+        rows = dout.reshape(dout.shape[0], -1).any(1).nonzero().squeeze(1)  # rows with a nonzero gradient
         zr, dr = z.index_select(0, rows), dout.index_select(0, rows)
         need_dz = ctx.needs_input_grad[0]
         if 0 < rows.numel() < _ConstInputLSTMRowRecompute.FUSED_BELOW:

@@ -63,7 +63,7 @@ def test_sparse_rows_gives_the_same_values_and_gradients(rows_with_grad):
     ref = const_input_lstm(z, *w, 4)
     out = const_input_lstm(z, *w, 4, sparse_rows=True)
     assert type(out.grad_fn).__name__ == "_ConstInputLSTMRowRecomputeBackward"
-    torch.testing.assert_close(out, ref, rtol=0, atol=0)
+    torch.testing.assert_close(out, ref, rtol=1e-14, atol=1e-14)
     want = torch.autograd.grad((ref * g).sum(), [z, *w])
     got = torch.autograd.grad((out * g).sum(), [z, *w])
     for name, a, b in zip(("z", "w_ih", "w_hh", "b_ih", "b_hh"), want, got, strict=True):

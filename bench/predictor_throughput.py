@@ -1,12 +1,16 @@
 """MHA-JAM training and inference speed next to MTP's, measured in the same run. Last line: JSON.
 
     python bench/predictor_throughput.py [--blocks 5] [--steps 3] [--no-paper] [--threads 2]
+                                         [--neighbours preset|uniform]
 
-A synthetic batch of 32 with the dataset's shapes (T = 5 history samples, 24 neighbour slots of which
-a random 0..24 are filled per sample, 12 future steps, 9-channel uint8 rasters, drivable distance
-map), as the training loop sees it (channels_last raster and model). Training = forward, loss,
-backward, gradient clipping, Adam step (``jam train``'s optimizer); inference = ``model(batch)`` of
-16 targets in eval mode under ``no_grad``. Each figure is the median of ``--blocks`` blocks of ``--steps`` steps after a
+A synthetic batch of 32 with the dataset's shapes (T = 5 history samples, 24 neighbour slots, 12
+future steps, 9-channel uint8 rasters, drivable distance map), as the training loop sees it
+(channels_last raster and model). The number of neighbours per sample is drawn from the ``nuscenes``
+preset's training split (``--neighbours preset``, the default: :data:`PRESET_NEIGHBOURS`, mean 3.1,
+at most 13) or uniformly from 0..24 (``uniform``: mean 12, a denser scene than the benchmark's,
+the fill of this bench's figures before 2026-12-17). Training = forward, loss, backward, gradient
+clipping, Adam step (``jam train``'s optimizer); inference = ``model(batch)`` of 16 targets in eval
+mode under ``no_grad``. Each figure is the median of ``--blocks`` blocks of ``--steps`` steps after a
 warm-up, on ``--threads`` threads; the models compared are timed in interleaved blocks (MHA-JAM,
 MTP, MHA-JAM mlp, MHA-JAM, ...), so their ratios are side by side even on a noisy machine.
 
@@ -50,10 +54,24 @@ from training.train import make_optimizer  # noqa: E402
 MLP_DECODER = {"decoder": "mlp", "decoder_hidden": 256}
 
 
+#: share of the ``nuscenes`` preset's training instances (32,186) with 0, 1, ..., 13 neighbours present at
+#: t_pred (``neighbour_class >= 0`` and valid at the last history step; none has more than 13)
+PRESET_NEIGHBOURS = (0.0645, 0.1579, 0.2104, 0.1933, 0.1484, 0.0982, 0.0643, 0.0359, 0.0164, 0.0067, 0.0033,
+                     0.0005, 0.0002, 0.0001)
+NEIGHBOUR_FILLS = ("preset", "uniform")
+
+
 def synthetic_batch(B: int, H: int, W: int, seed: int = 0, N: int = 24, T: int = 5, F: int = 12,
-                    grid: tuple[int, int] = (28, 28)) -> dict[str, torch.Tensor]:
+                    grid: tuple[int, int] = (28, 28), neighbours: str = "preset") -> dict[str, torch.Tensor]:
+    """``neighbours``: ``preset`` (counts drawn from :data:`PRESET_NEIGHBOURS`) or ``uniform`` (0..N)."""
     g = torch.Generator().manual_seed(seed)
-    present = torch.arange(N)[None] < torch.randint(0, N + 1, (B, 1), generator=g)
+    if neighbours == "preset":
+        counts = torch.multinomial(torch.tensor(PRESET_NEIGHBOURS), B, replacement=True, generator=g)
+    elif neighbours == "uniform":
+        counts = torch.randint(0, N + 1, (B,), generator=g)
+    else:
+        raise ValueError(f"synthetic_batch: neighbours must be one of {', '.join(NEIGHBOUR_FILLS)}, got {neighbours!r}")
+    present = torch.arange(N)[None] < counts.clamp(max=N)[:, None]
     mask = present[..., None].expand(-1, -1, T).clone()
     cell = torch.stack((torch.randint(0, grid[0], (B, N), generator=g),
                         torch.randint(0, grid[1], (B, N), generator=g)), -1)
@@ -156,6 +174,8 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=3, help="steps per block (paper configs: 1)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--no-paper", action="store_true", help="skip the (slow) ResNet-50 paper configs")
+    ap.add_argument("--neighbours", choices=NEIGHBOUR_FILLS, default="preset",
+                    help="neighbours per sample: as in the nuscenes preset (default) or uniform 0..24")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     probe = probe_bf16()
@@ -163,9 +183,10 @@ def main() -> None:
     print(f"threads {torch.get_num_threads()}; matmul 512^3: fp32 {probe['fp32_gflops']:.0f} GFLOP/s, "
           f"bf16 {probe['bf16_gflops']:.0f} GFLOP/s -> bf16 autocast {'on' if bf16 else 'off'}")
     res: dict[str, float | bool | None] = {}
-    b32, b16 = synthetic_batch(32, 100, 100), synthetic_batch(16, 100, 100, seed=1)
+    nf = args.neighbours
+    b32, b16 = synthetic_batch(32, 100, 100, neighbours=nf), synthetic_batch(16, 100, 100, seed=1, neighbours=nf)
     n_nb = int(b32["neighbour_class"].ge(0).sum())
-    print(f"default: batch 32, 100x100 raster, {n_nb} neighbours in the batch")
+    print(f"default: batch 32, 100x100 raster, {n_nb} neighbours in the batch ({nf} fill)")
     mlp = MLP_DECODER
     models = {"": ("mha-jam", {}), "mtp_": ("mtp", {}), "mlp_": ("mha-jam", mlp)}
     rates = _median_rates({k: train_step(n, c, b32, bf16) for k, (n, c) in models.items()}, 32, args.blocks,
@@ -193,7 +214,7 @@ def main() -> None:
     if args.no_paper:
         res["paper_train_samples_per_second"] = res["mtp_paper_train_samples_per_second"] = None
     else:
-        pb = synthetic_batch(32, 500, 500, seed=2)
+        pb = synthetic_batch(32, 500, 500, seed=2, neighbours=nf)
         mb = dict(pb, raster=torch.randint(0, 256, (32, 9, 224, 224), dtype=torch.uint8).contiguous(
             memory_format=torch.channels_last))
         trunk = {"kind": "resnet50", "resnet_stages": 2}
@@ -207,6 +228,7 @@ def main() -> None:
     res["matmul_gflops_fp32"] = probe["fp32_gflops"]
     res["matmul_gflops_bf16"] = probe["bf16_gflops"]
     res["bf16_autocast"] = bf16
+    res["neighbours"] = nf
     print(json.dumps({k: (round(v, 3) if isinstance(v, float) else v) for k, v in res.items()}))
 
 

@@ -46,6 +46,10 @@ cells, L modes, F future steps):
    with input z_l at every step (on the CPU :func:`predictor.const_lstm.const_input_lstm`, which
    projects the constant input once; the fused ``nn.LSTM`` elsewhere); a fully connected
    layer gives per step (mu_x, mu_y, sigma_x, sigma_y, rho) (:func:`predictor.losses.gaussian_params`).
+   In training without the off-road term the loss's gradient reaches one mode per sample (L_reg is
+   the min over modes, L_cl reads the logits only), so the decoder runs all B L rows without
+   keeping activations and back-propagates only the rows that get a gradient (``sparse_rows`` of
+   :func:`~predictor.const_lstm.const_input_lstm`: the same values and gradients).
    ``decoder="mlp"`` (not the paper's) replaces it with one shared two-layer perceptron from z_l to
    all steps' parameters at once (see :attr:`MHAJAMConfig.decoder` for why).
 6. **Mode probabilities**: the L contexts z_l concatenated -> FC (``hidden``) -> ReLU -> FC (L) ->
@@ -486,9 +490,10 @@ class _Decoder(nn.Module):
     """LSTM over F steps with the context z as its input at every step. The weights are an
     ``nn.LSTM``'s (its state-dict keys); on the CPU in fp32, from :attr:`CONST_MIN_ROWS` rows up, it
     runs as :func:`predictor.const_lstm.const_input_lstm` (the same function, with the constant
-    input projected once: ~1.9x faster to train at a batch's B L = 512 rows, ~1.3x without
-    gradients at 256, see ``bench/predictor_throughput.py``); on CUDA, under autocast, or for fewer
-    rows, as the fused ``nn.LSTM``."""
+    input projected once: ~2x faster to train at a batch's B L = 512 rows, ~1.3x without gradients
+    at 256, and ~4x when only the best mode's 32 rows get a gradient, ``sparse_rows``; see
+    ``bench/predictor_throughput.py``); on CUDA, under autocast, or for fewer rows, as the fused
+    ``nn.LSTM``."""
 
     #: below this many rows the fused nn.LSTM's one call beats the constant-input loop's ~11 small
     #: ops per step (measured on one thread: 6 rows 0.5 against 1.2 ms without gradients, 1.5

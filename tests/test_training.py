@@ -48,6 +48,7 @@ def test_mtp_trains_checkpoints_and_resumes_exactly(data, tmp_path, monkeypatch)
     raw = torch.load(tmp_path / "full" / "last.pt", weights_only=True)
     assert raw["train_config"]["batch_size"] == 16 and raw["model_config"]["hidden"] == 16
     assert raw["versions"]["torch"] and raw["data"]["future_steps"] == 12
+    assert raw["optimizer_state"]["param_groups"][0]["fused"] is True  # make_optimizer's fused Adam on the CPU
     lines = (tmp_path / "full" / "metrics.jsonl").read_text().splitlines()
     assert [json.loads(x)["epoch"] for x in lines] == [1, 2]
     assert any((tmp_path / "full" / "tb").iterdir())

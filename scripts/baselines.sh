@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # Reproduce results/nuscenes: MHA-JAM and the paper's baselines on the nuscenes preset (32,186 / 8,560 / 9,041
 # instances), Table I on test and on test_unseen (layouts never seen in training).
-# About 8.5 hours on 2 idle CPU cores (each MHA-JAM ~1 hour, ~45 min with the mlp decoder; the 12-epoch pair ~1.5 hours, the
-# 20-epoch default MHA-JAM ~1 hour, MHA-JAM (off-road) ~1.3 hours);
+# About 9 hours on 2 idle CPU cores (each MHA-JAM ~1 hour, ~45 min with the mlp decoder; the 12-epoch pair ~1.5 hours, the
+# 20-epoch default MHA-JAM ~1 hour, MHA-JAM (off-road) ~1.3 hours, MTP ~25 min: it stops early);
 # pass a device to use a GPU: bash scripts/baselines.sh cuda
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -34,8 +34,8 @@ if [ ! -f "$RUNS/mtp-12/best.pt" ]; then
   .venv/bin/jam train --data "$DATA" --model mtp --set epochs=12 --out "$RUNS/mtp-12" --device "$DEVICE"
 fi
 # the default training config as it stands (20 epochs, cosine, patience 5): the paper's MHA-JAM (results/nuscenes/default20)
-# and MHA-JAM (off-road) (results/nuscenes/default20/offroad)
-for m in mha-jam mha-jam-offroad; do
+# MHA-JAM (off-road) (results/nuscenes/default20/offroad) and MTP at that equal budget (results/nuscenes/default20/mtp)
+for m in mha-jam mha-jam-offroad mtp; do
   if [ ! -f "$RUNS/$m-default/best.pt" ]; then
     .venv/bin/jam train --data "$DATA" --model "$m" --out "$RUNS/$m-default" --device "$DEVICE"
   fi
@@ -53,8 +53,10 @@ eval_both() {
 eval_both "$OUT/epochs12" "cv,$RUNS/mha-jam-offroad-mlp-12,$RUNS/mtp-12"
 eval_both "$OUT/default20" "cv,$RUNS/mha-jam-default,$RUNS/mha-jam-offroad-mlp-12,$RUNS/mtp-12"
 eval_both "$OUT/default20/offroad" "cv,$RUNS/mha-jam-offroad-default"
+eval_both "$OUT/default20/mtp" "cv,$RUNS/mtp-default"
 cp "$RUNS/mha-jam-default/metrics.jsonl" "$OUT/default20/train_mha-jam.jsonl"
 cp "$RUNS/mha-jam-offroad-default/metrics.jsonl" "$OUT/default20/train_mha-jam-offroad.jsonl"
+cp "$RUNS/mtp-default/metrics.jsonl" "$OUT/default20/train_mtp.jsonl"
 cp "$RUNS/mha-jam-offroad-mlp-12/metrics.jsonl" "$OUT/epochs12/train_mha-jam-offroad-mlp.jsonl"
 cp "$RUNS/mtp-12/metrics.jsonl" "$OUT/epochs12/train_mtp.jsonl"
 for m in mha-jam mha-jam-offroad mha-jam-mlp mha-jam-offroad-mlp mtp multipath covernet; do cp "$RUNS/$m/metrics.jsonl" "$OUT/train_$m.jsonl"; done

@@ -18,6 +18,7 @@ Measured on 2 threads at the default decoder size (128 inputs, 128 units, 12 ste
 from __future__ import annotations
 
 import torch
+from torch.autograd.function import once_differentiable
 
 __all__ = ["const_input_lstm"]
 
@@ -106,6 +107,7 @@ class _ConstInputLSTM(torch.autograd.Function):
         return hs.transpose(0, 1)  # [R, steps, H]
 
     @staticmethod
+    @once_differentiable
     def backward(ctx, dout):
         z, w_ih, w_hh, hs, acts, cs, tcs = ctx.saved_tensors
         dz, dw_ih, dw_hh, db = _backward(z, w_ih, w_hh, hs, acts, cs, tcs, dout, ctx.needs_input_grad[0])
@@ -133,13 +135,19 @@ class _ConstInputLSTMRowRecompute(torch.autograd.Function):
     FUSED_BELOW = 48
 
     @staticmethod
+    @once_differentiable
     def backward(ctx, dout):
         z, w_ih, w_hh, b_ih, b_hh = ctx.saved_tensors
         rows = dout.reshape(dout.shape[0], -1).any(1).nonzero().squeeze(1)  # rows with a nonzero gradient
         zr, dr = z.index_select(0, rows), dout.index_select(0, rows)
         need_dz = ctx.needs_input_grad[0]
-        if 0 < rows.numel() < _ConstInputLSTMRowRecompute.FUSED_BELOW:
-            with torch.enable_grad():
+        if rows.numel() == 0:  # no row reaches the loss: every gradient is zero
+            zero = [torch.zeros_like(t) for t in (w_ih, w_hh, b_ih, b_hh)]
+            return (torch.zeros_like(z) if need_dz else None), *zero, None
+        if rows.numel() < _ConstInputLSTMRowRecompute.FUSED_BELOW:
+            # recomputed as the forward ran: with gradients, and in the inputs' dtype whatever autocast
+            # context the backward is called from
+            with torch.enable_grad(), torch.autocast(zr.device.type, enabled=False):
                 leaves = [zr.detach().requires_grad_(need_dz)] + [w.detach().requires_grad_() for w in
                                                                    (w_ih, w_hh, b_ih, b_hh)]
                 R, H = zr.shape[0], w_hh.shape[1]

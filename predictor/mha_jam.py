@@ -384,19 +384,21 @@ class GridAttention(nn.Module):
             if not isinstance(blk, SparseCells):
                 continue
             v = blk.values
+            acc = torch.promote_types(v.dtype, torch.float32)  # scatters accumulate in fp32 even under bf16
             lk = torch.bmm(u[blk.batch, :, c0:c1].to(v.dtype), v[:, :, None])[..., 0]  # [K, L]: u_l . h_k
-            if logits is None:
-                logits = v.new_zeros(B, L, blk.cells)
+            logits = v.new_zeros(B, L, blk.cells, dtype=acc) if logits is None else logits.to(acc)
             # scattered into the agents' cells (accumulate: agents sharing a cell add up)
-            logits = logits.transpose(1, 2).index_put((blk.batch, blk.cell), lk.to(logits.dtype),
+            logits = logits.transpose(1, 2).index_put((blk.batch, blk.cell), lk.to(acc),
                                                       accumulate=True).transpose(1, 2)
         alpha = (logits if logits.dtype in (torch.float32, torch.float64) else logits.float()).softmax(-1)
         gs = []
         for blk, U in zip(blocks, res, strict=True):
             if isinstance(blk, SparseCells):
                 v = blk.values
-                ak = alpha.transpose(1, 2)[blk.batch, blk.cell].to(v.dtype)  # [K, L]: each agent's cell's weight
-                gs.append(v.new_zeros(B, L, v.shape[1]).index_add(0, blk.batch, ak[:, :, None] * v[:, None, :]))
+                acc = torch.promote_types(v.dtype, torch.float32)
+                ak = alpha.transpose(1, 2)[blk.batch, blk.cell].to(acc)  # [K, L]: each agent's cell's weight
+                gs.append(v.new_zeros(B, L, v.shape[1], dtype=acc).index_add(
+                    0, blk.batch, ak[:, :, None] * v.to(acc)[:, None, :]))
                 continue
             a = alpha if U is None else torch.matmul(alpha, U.to(alpha.dtype))  # [B, L, S_i]
             gs.append(torch.matmul(a.to(blk.dtype), blk))  # [B, L, C_i]: sum_s alpha_l,s F_s
@@ -491,7 +493,8 @@ class _Decoder(nn.Module):
     ``nn.LSTM``'s (its state-dict keys); on the CPU in fp32, from :attr:`CONST_MIN_ROWS` rows up, it
     runs as :func:`predictor.const_lstm.const_input_lstm` (the same function, with the constant
     input projected once: ~2x faster to train at a batch's B L = 512 rows, ~1.3x without gradients
-    at 256, and ~4x when only the best mode's 32 rows get a gradient, ``sparse_rows``; see
+    at 256; when only the best mode's 32 rows get a gradient, ``sparse_rows``, another ~1.9x, ~4x
+    faster than the fused ``nn.LSTM``; see
     ``bench/predictor_throughput.py``); on CUDA, under autocast, or for fewer rows, as the fused
     ``nn.LSTM``."""
 
@@ -583,6 +586,7 @@ class MHAJAM(nn.Module):
         m = torch.cat((torch.ones(B, T, dtype=torch.bool, device=hist.device), nmask[bi, ni]), 0)
         h = self.encoder(x, m)
         ci = cell[bi, ni]
+        ci = ci.long()  # (an int8 / uint8 cell would overflow M N, and be read as a mask by index_put)
         soc = SparseCells(h[B:], bi, ci[:, 0] * N + ci[:, 1], B, M * N)  # the social tensor, agents' rows only
         return h[:B], soc
 

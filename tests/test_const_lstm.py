@@ -50,7 +50,7 @@ def test_float32_at_the_decoders_size_and_without_gradients():
 
 
 @pytest.mark.parametrize("rows_with_grad", [0, 3, 40, 60, 64])
-def test_sparse_rows_gives_the_same_values_and_gradients(rows_with_grad):
+def test_sparse_rows_gives_the_same_values_and_gradients(rows_with_grad, monkeypatch):
     """``sparse_rows``: the forward keeps nothing and the backward recomputes only the rows with a
     nonzero output gradient (through the fused LSTM below FUSED_BELOW rows, this module's recurrence
     above): the values and every gradient equal the full backward's, for none, few, many or all of
@@ -65,7 +65,19 @@ def test_sparse_rows_gives_the_same_values_and_gradients(rows_with_grad):
     assert type(out.grad_fn).__name__ == "_ConstInputLSTMRowRecomputeBackward"
     torch.testing.assert_close(out, ref, rtol=1e-14, atol=1e-14)
     want = torch.autograd.grad((ref * g).sum(), [z, *w])
+    import predictor.const_lstm as C
+
+    kept, real_run = [], C._run
+
+    def spy(zz, *a, keep, **k):
+        if keep:
+            kept.append(zz.shape[0])
+        return real_run(zz, *a, keep=keep, **k)
+
+    monkeypatch.setattr(C, "_run", spy)
     got = torch.autograd.grad((out * g).sum(), [z, *w])
+    # only the rows with a gradient were recomputed (below FUSED_BELOW by the fused LSTM instead)
+    assert kept == ([rows_with_grad] if rows_with_grad >= C._ConstInputLSTMRowRecompute.FUSED_BELOW else [])
     for name, a, b in zip(("z", "w_ih", "w_hh", "b_ih", "b_hh"), want, got, strict=True):
         torch.testing.assert_close(b, a, rtol=1e-10, atol=1e-12, msg=lambda s, name=name: f"d/d{name}: {s}")
     # z without gradient: only the weights'

@@ -327,15 +327,35 @@ def test_sparse_social_block_equals_the_dense_social_tensor_fp64():
         att(q, [sp], [U])
 
 
-@pytest.mark.parametrize("name", ["mha-jam", "mha-jah", "mha-jam-offroad"])
-def test_training_gradients_equal_with_and_without_the_row_sparse_decoder(name):
+def test_sparse_social_block_under_bf16_autocast_stays_close_to_fp32():
+    """Under CPU bf16 autocast the sparse block's scatters accumulate in float32: attention weights
+    and outputs stay within bf16 rounding of the float32 ones."""
+    torch.manual_seed(0)
+    B, S, C = 2, 16, 8
+    vals = torch.randn(40, C)
+    sp = SparseCells(vals, torch.randint(0, B, (40,)), torch.randint(0, S, (40,)), B, S)
+    att = GridAttention(6, C, heads=3, head_dim=4)
+    q = torch.randn(B, 6)
+    a32, w32 = att(q, [sp])
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        a16, w16 = att(q, [sp.to(torch.bfloat16)])
+    assert w16.dtype == torch.float32 and torch.isfinite(a16).all()
+    torch.testing.assert_close(w16, w32, atol=2e-2, rtol=5e-2)
+    torch.testing.assert_close(a16.float(), a32, atol=5e-2, rtol=5e-2)
+
+
+@pytest.mark.parametrize("name,B,L", [("mha-jam", 6, 8), ("mha-jam", 50, 2), ("mha-jah", 6, 8),
+                                      ("mha-jam-offroad", 6, 8)])
+def test_training_gradients_equal_with_and_without_the_row_sparse_decoder(name, B, L):
     """In training without the off-road term the decoder back-propagates only the rows the loss
     reaches (the best mode of each sample): the loss and every parameter's gradient equal the full
-    backward's. With it (mha-jam-offroad) every row is trained, and the gradients match too."""
+    backward's, with B = 6 rows recomputed by the fused LSTM and with B = 50 by the module's own
+    recurrence. With the off-road term (mha-jam-offroad) every mode gets a gradient, and the model
+    does not ask for the row-sparse backward."""
     import predictor.mha_jam as mj
 
-    m = small(name, modes=8).double().train()  # B L = 48 rows: the constant-input decoder runs
-    b = {k: (v.double() if v.is_floating_point() else v) for k, v in batch(B=6).items()}
+    m = small(name, modes=L).double().train()  # B L >= 32 rows: the constant-input decoder runs
+    b = {k: (v.double() if v.is_floating_point() else v) for k, v in batch(B=B).items()}
     b["raster"] = b["raster"].double() / 255
     # batch norm in train mode updates its running statistics on every forward: the same start
     state = {k: v.clone() for k, v in m.state_dict().items()}

@@ -139,11 +139,11 @@ class _ConstInputLSTMRowRecompute(torch.autograd.Function):
     def backward(ctx, dout):
         z, w_ih, w_hh, b_ih, b_hh = ctx.saved_tensors
         rows = dout.reshape(dout.shape[0], -1).any(1).nonzero().squeeze(1)  # rows with a nonzero gradient
-        zr, dr = z.index_select(0, rows), dout.index_select(0, rows)
         need_dz = ctx.needs_input_grad[0]
         if rows.numel() == 0:  # no row reaches the loss: every gradient is zero
             zero = [torch.zeros_like(t) for t in (w_ih, w_hh, b_ih, b_hh)]
             return (torch.zeros_like(z) if need_dz else None), *zero, None
+        zr, dr = z.index_select(0, rows), dout.index_select(0, rows)
         if rows.numel() < _ConstInputLSTMRowRecompute.FUSED_BELOW:
             # recomputed as the forward ran: with gradients, and in the inputs' dtype whatever autocast
             # context the backward is called from

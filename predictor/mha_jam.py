@@ -317,6 +317,15 @@ class SparseCells:
                              f"{tuple(batch.shape)}, {tuple(cell.shape)}")
         self.values, self.batch, self.cell, self.size, self.cells = values, batch, cell, int(size), int(cells)
 
+    @classmethod
+    def on_grid(cls, values: torch.Tensor, batch: torch.Tensor, cells: torch.Tensor, size: int,
+                grid: tuple[int, int]) -> SparseCells:
+        """From (row, col) cells [K, 2] of an (M, N) grid (widened to int64 first: an int8 / uint8
+        cell would overflow M N, and be read as a mask by ``index_put``)."""
+        M, N = grid
+        cells = cells.long()
+        return cls(values, batch, cells[:, 0] * N + cells[:, 1], size, M * N)
+
     @property
     def shape(self) -> tuple[int, int, int]:
         return (self.size, self.cells, self.values.shape[1])
@@ -368,28 +377,23 @@ class GridAttention(nn.Module):
         q = self.query(query).view(B, L, d)
         # u_l = W_k,l^T q_l / sqrt(d): one channel vector per head
         u = torch.matmul(q.transpose(0, 1), self.key.weight.view(L, d, C)).transpose(0, 1) * (d ** -0.5)  # [B,L,C]
-        spans, c0 = [], 0
-        for blk in blocks:
-            spans.append((c0, c0 + blk.shape[-1]))
-            c0 += blk.shape[-1]
-        logits = None
-        for blk, U, (c0, c1) in zip(blocks, res, spans, strict=True):
+        logits, c0 = None, 0
+        for blk, U in zip(blocks, res, strict=True):
+            c1 = c0 + blk.shape[-1]
             if isinstance(blk, SparseCells):
-                continue
-            part = torch.matmul(u[..., c0:c1].to(blk.dtype), blk.transpose(1, 2))  # [B, L, S_i]
-            if U is not None:
-                part = torch.matmul(part, U.t().to(part.dtype))  # [B, L, S]
-            logits = part if logits is None else logits + part.to(logits.dtype)
-        for blk, (c0, c1) in zip(blocks, spans, strict=True):
-            if not isinstance(blk, SparseCells):
-                continue
-            v = blk.values
-            acc = torch.promote_types(v.dtype, torch.float32)  # scatters accumulate in fp32 even under bf16
-            lk = torch.bmm(u[blk.batch, :, c0:c1].to(v.dtype), v[:, :, None])[..., 0]  # [K, L]: u_l . h_k
-            logits = v.new_zeros(B, L, blk.cells, dtype=acc) if logits is None else logits.to(acc)
-            # scattered into the agents' cells (accumulate: agents sharing a cell add up)
-            logits = logits.transpose(1, 2).index_put((blk.batch, blk.cell), lk.to(acc),
-                                                      accumulate=True).transpose(1, 2)
+                v = blk.values
+                acc = torch.promote_types(v.dtype, torch.float32)  # scatters accumulate in fp32 even under bf16
+                lk = torch.bmm(u[blk.batch, :, c0:c1].to(v.dtype), v[:, :, None])[..., 0]  # [K, L]: u_l . h_k
+                logits = v.new_zeros(B, L, blk.cells, dtype=acc) if logits is None else logits.to(acc)
+                # scattered into the agents' cells (accumulate: agents sharing a cell add up)
+                logits = logits.transpose(1, 2).index_put((blk.batch, blk.cell), lk.to(acc),
+                                                          accumulate=True).transpose(1, 2)
+            else:
+                part = torch.matmul(u[..., c0:c1].to(blk.dtype), blk.transpose(1, 2))  # [B, L, S_i]
+                if U is not None:
+                    part = torch.matmul(part, U.t().to(part.dtype))  # [B, L, S]
+                logits = part if logits is None else logits + part.to(logits.dtype)
+            c0 = c1
         alpha = (logits if logits.dtype in (torch.float32, torch.float64) else logits.float()).softmax(-1)
         gs = []
         for blk, U in zip(blocks, res, strict=True):
@@ -432,11 +436,7 @@ def social_tensor(states: torch.Tensor, batch_index: torch.Tensor, cells: torch.
     """Encoder states ``states`` [K, C] of K agents in samples ``batch_index`` [K] at grid cells
     ``cells`` [K, 2] (row, col) -> social tensor [B, M N, C] (cells row-major); agents sharing a
     cell are summed; empty cells are 0."""
-    M, N = grid
-    out = states.new_zeros(batch_size * M * N, states.shape[-1])
-    flat = (batch_index * M + cells[:, 0]) * N + cells[:, 1]
-    out.index_add_(0, flat, states)
-    return out.view(batch_size, M * N, states.shape[-1])
+    return SparseCells.on_grid(states, batch_index, cells, batch_size, grid).dense()
 
 
 def resample_to_grid(fmap: torch.Tensor, grid: tuple[int, int]) -> torch.Tensor:
@@ -494,9 +494,8 @@ class _Decoder(nn.Module):
     runs as :func:`predictor.const_lstm.const_input_lstm` (the same function, with the constant
     input projected once: ~2x faster to train at a batch's B L = 512 rows, ~1.3x without gradients
     at 256; when only the best mode's 32 rows get a gradient, ``sparse_rows``, another ~1.9x, ~4x
-    faster than the fused ``nn.LSTM``; see
-    ``bench/predictor_throughput.py``); on CUDA, under autocast, or for fewer rows, as the fused
-    ``nn.LSTM``."""
+    faster than the fused ``nn.LSTM``; see ``bench/predictor_throughput.py``); on CUDA, under
+    autocast, or for fewer rows, as the fused ``nn.LSTM``."""
 
     #: below this many rows the fused nn.LSTM's one call beats the constant-input loop's ~11 small
     #: ops per step (measured on one thread: 6 rows 0.5 against 1.2 ms without gradients, 1.5
@@ -585,9 +584,7 @@ class MHAJAM(nn.Module):
         x = torch.cat((hist, nb[bi, ni].to(wdt)), 0)  # target rows first, then the counted neighbours
         m = torch.cat((torch.ones(B, T, dtype=torch.bool, device=hist.device), nmask[bi, ni]), 0)
         h = self.encoder(x, m)
-        ci = cell[bi, ni]
-        ci = ci.long()  # (an int8 / uint8 cell would overflow M N, and be read as a mask by index_put)
-        soc = SparseCells(h[B:], bi, ci[:, 0] * N + ci[:, 1], B, M * N)  # the social tensor, agents' rows only
+        soc = SparseCells.on_grid(h[B:], bi, cell[bi, ni], B, c.grid)  # the social tensor, agents' rows only
         return h[:B], soc
 
     def _map(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor | None]:

@@ -21,6 +21,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from agents.rl import RLConfig, build_modules, make_env  # noqa: E402
+from training.malloc import tune_malloc  # noqa: E402
 
 
 def main() -> None:
@@ -29,6 +30,7 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=8, help="timed steps per setting (alternating)")
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     args = ap.parse_args()
+    tune_malloc()  # as the jam command line runs (training/malloc.py)
     if args.threads:
         torch.set_num_threads(args.threads)
     from tensordict.nn import set_composite_lp_aggregate

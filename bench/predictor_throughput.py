@@ -48,6 +48,7 @@ from predictor.const_lstm import const_input_lstm  # noqa: E402
 from predictor.mha_jam import probe_bf16  # noqa: E402
 from predictor.registry import build_model  # noqa: E402
 from training.config import TrainConfig  # noqa: E402
+from training.malloc import tune_malloc  # noqa: E402
 from training.train import make_optimizer  # noqa: E402
 
 #: MHA-JAM's non-paper decoder, as in the mlp rows of results/nuscenes
@@ -177,10 +178,12 @@ def main() -> None:
     ap.add_argument("--neighbours", choices=NEIGHBOUR_FILLS, default="preset",
                     help="neighbours per sample: as in the nuscenes preset (default) or uniform 0..24")
     args = ap.parse_args()
+    malloc = tune_malloc()  # as jam train runs (training/malloc.py)
     torch.set_num_threads(args.threads)
     probe = probe_bf16()
     bf16 = probe["use_bf16"]
-    print(f"threads {torch.get_num_threads()}; matmul 512^3: fp32 {probe['fp32_gflops']:.0f} GFLOP/s, "
+    print(f"threads {torch.get_num_threads()}; glibc malloc thresholds: {malloc}; "
+          f"matmul 512^3: fp32 {probe['fp32_gflops']:.0f} GFLOP/s, "
           f"bf16 {probe['bf16_gflops']:.0f} GFLOP/s -> bf16 autocast {'on' if bf16 else 'off'}")
     res: dict[str, float | bool | None] = {}
     nf = args.neighbours
@@ -229,6 +232,7 @@ def main() -> None:
     res["matmul_gflops_bf16"] = probe["bf16_gflops"]
     res["bf16_autocast"] = bf16
     res["neighbours"] = nf
+    res["malloc"] = malloc
     print(json.dumps({k: (round(v, 3) if isinstance(v, float) else v) for k, v in res.items()}))
 
 

@@ -25,6 +25,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from agents.rl import RLConfig, build_modules, make_env  # noqa: E402
+from training.malloc import tune_malloc  # noqa: E402
 
 
 def main() -> None:
@@ -38,6 +39,7 @@ def main() -> None:
     ap.add_argument("--bf16", action="store_true", help="run the predictor under bf16 autocast")
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     args = ap.parse_args()
+    tune_malloc()  # as the jam command line runs (training/malloc.py)
     if args.threads:
         torch.set_num_threads(args.threads)
 

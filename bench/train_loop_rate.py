@@ -41,6 +41,7 @@ from predictor_throughput import MLP_DECODER, _median_rate, synthetic_batch, tra
 from predictor.mha_jam import probe_bf16  # noqa: E402
 from training.config import train_config  # noqa: E402
 from training.datagen import generate, preset_config  # noqa: E402
+from training.malloc import tune_malloc  # noqa: E402
 from training.train import train  # noqa: E402
 
 #: bench name -> (registered model, model overrides)
@@ -68,6 +69,7 @@ def main() -> None:
     ap.add_argument("--only", choices=sorted(MODELS), help=argparse.SUPPRESS)  # the per-model subprocess
     ap.add_argument("--bf16", choices=("0", "1"), help=argparse.SUPPRESS)
     args = ap.parse_args()
+    tune_malloc()  # as the jam command line runs (training/malloc.py)
     if args.batches < 10:
         raise SystemExit(f"--batches must be at least 10, got {args.batches}")
     if args.rounds < 1:

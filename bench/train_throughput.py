@@ -30,6 +30,7 @@ import torch  # noqa: E402
 from predictor.registry import build_model  # noqa: E402
 from training.datagen import generate, preset_config  # noqa: E402
 from training.dataset import PredictionDataset, collate  # noqa: E402
+from training.malloc import tune_malloc  # noqa: E402
 from training.train import _to, train_config  # noqa: E402
 
 
@@ -77,6 +78,7 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=60)
     ap.add_argument("--models", default="mtp,multipath,covernet")
     args = ap.parse_args()
+    tune_malloc()  # as the jam command line runs (training/malloc.py)
     tmp = None
     root = Path(args.data) if args.data else Path(tmp := tempfile.mkdtemp(prefix="jam-train-bench-"))
     try:

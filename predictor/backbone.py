@@ -141,7 +141,8 @@ class RasterBackbone(nn.Module):
             self.load_pretrained(c.pretrained)
 
     def forward(self, raster: torch.Tensor) -> torch.Tensor:
-        x = raster.float() * (1.0 / 255.0) if raster.dtype == torch.uint8 else raster
+        # scaled in place: one float buffer, not two (the same values)
+        x = raster.float().mul_(1.0 / 255.0) if raster.dtype == torch.uint8 else raster
         if self.config.kind == "light":
             return self.stages(self.stem(x))
         x = self.maxpool(torch.relu(self.bn1(self.conv1(x))))

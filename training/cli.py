@@ -404,6 +404,9 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
+        from .malloc import tune_malloc
+
+        tune_malloc()  # this process's tensors reuse freed heap memory (training/malloc.py)
         return args.func(args)
     except ValueError as e:  # configuration and dataset errors: one clear line, no traceback
         print(f"jam {args.command}: error: {e}", file=sys.stderr)

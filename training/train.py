@@ -164,6 +164,9 @@ def train(data: str | os.PathLike, model_name: str, config: TrainConfig, out: st
     final summary (best metric, epochs run). ``resume``: True for ``out/last.pt`` or a checkpoint path."""
     from tqdm import tqdm
 
+    from .malloc import tune_malloc
+
+    tune_malloc()  # freed activations stay in the heap, not re-faulted every step (training/malloc.py)
     mcfg = model_config(model_name, config.model)  # an unknown model is an error with a hint
     dev = resolve_device(device, int(os.environ.get("LOCAL_RANK", "0")))
     dist = init_distributed(dev)

@@ -593,7 +593,7 @@ class MHAJAM(nn.Module):
         c = self.config
         r = batch["raster"]
         if c.input_size is not None and tuple(r.shape[-2:]) != c.input_size:
-            x = r.float() * (1.0 / 255.0) if r.dtype == torch.uint8 else r
+            x = r.float().mul_(1.0 / 255.0) if r.dtype == torch.uint8 else r
             r = F.interpolate(x, size=c.input_size, mode="area")
         f = self.backbone(r)
         hw = tuple(f.shape[-2:])

@@ -62,9 +62,17 @@ def test_jam_reports_a_bad_setting_in_one_line(fresh, capsys):
     assert "JAM_MALLOC_TUNING='2'" in err and "Traceback" not in err
 
 
+def test_other_c_libraries_are_left_alone(fresh):
+    fresh.setattr(malloc.platform, "libc_ver", lambda: ("", ""))  # e.g. musl
+    assert malloc.tune_malloc() == "not glibc"
+
+
 @pytest.mark.skipif(not GLIBC, reason="glibc only")
-def test_tuned_here(fresh):
+def test_tuned_here_once(fresh):
     assert malloc.tune_malloc() == "tuned"
+    assert malloc.tune_malloc() == "tuned"
+    with pytest.raises(ValueError, match="already tuned with mmap_threshold=33554432"):
+        malloc.tune_malloc(trim_threshold=1 << 20)
 
 
 # A fresh process allocates and frees a 6 MB tensor (a batch's float raster) 100 times to settle its

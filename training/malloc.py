@@ -41,17 +41,20 @@ TRIM_THRESHOLD = 256 << 20
 
 _M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3  # glibc <malloc.h>
 _OTHER_ALLOCATORS = ("jemalloc", "tcmalloc", "mimalloc")
-_applied: str | None = None
+_applied: tuple[str, tuple[int, int]] | None = None  # (answer, thresholds asked for)
 
 
 def tune_malloc(mmap_threshold: int = MMAP_THRESHOLD, trim_threshold: int = TRIM_THRESHOLD) -> str:
     """Fix glibc's mmap and trim thresholds for this process (see the module docstring). Returns
     what happened, one of ``"tuned"``, ``"off"`` (``JAM_MALLOC_TUNING=0``), ``"user allocator"``,
-    ``"user thresholds"`` or ``"not glibc"``. Idempotent; a call after the first returns the first
-    call's answer."""
+    ``"user thresholds"`` or ``"not glibc"``. Decided once per process: a later call returns the
+    first call's answer, and one asking for other thresholds is an error (not silently ignored)."""
     global _applied
     if _applied is not None:
-        return _applied
+        if (mmap_threshold, trim_threshold) != _applied[1]:
+            raise ValueError(f"tune_malloc: this process was already tuned with mmap_threshold={_applied[1][0]}, "
+                             f"trim_threshold={_applied[1][1]} ({_applied[0]}); it is decided once per process")
+        return _applied[0]
     setting = os.environ.get(ENV, "1").strip()
     if setting not in ("0", "1"):
         raise ValueError(f"{ENV}={setting!r}: use 1 (tune glibc malloc's thresholds, the default) or 0 (leave them)")
@@ -79,5 +82,5 @@ def tune_malloc(mmap_threshold: int = MMAP_THRESHOLD, trim_threshold: int = TRIM
                 raise RuntimeError(f"tune_malloc: glibc's mallopt refused mmap_threshold={mmap_threshold} or "
                                    f"trim_threshold={trim_threshold} (set {ENV}=0 to skip the tuning)")
             result = "tuned"
-    _applied = result
+    _applied = (result, (mmap_threshold, trim_threshold))
     return result

@@ -69,10 +69,11 @@ def make_optimizer(model: torch.nn.Module, config: TrainConfig) -> torch.optim.A
     """Adam as ``jam train`` builds it, with the fused kernel where the parameters' device has one
     (CPU and CUDA): one update over all parameter tensors. On the CPU, measured on 2 threads, a
     step of MHA-JAM's 48 tensors (1.46M parameters) takes 1.2 ms fused, 3.8 ms with ``foreach`` and
-    6.7 ms in the per-tensor loop; MTP's 31 tensors 0.5 / 1.5 / 2.1 ms. The same update as the loop,
-    equal to float rounding (parameters differ by ~1e-8 after a few steps, so a run is not bit for
-    bit the earlier code's). A resumed run keeps the kernel its checkpoint was saved with (``load_state_dict`` restores
-    the parameter groups' ``fused`` / ``foreach`` flags), so a checkpoint of either loads."""
+    6.7 ms in the per-tensor loop; MTP's 31 tensors 0.5 / 1.5 / 2.1 ms. The same update as the
+    loop, equal to float rounding (parameters differ by ~1e-8 after a few steps, so a run is not
+    bit for bit the earlier code's). A resumed run keeps the kernel its checkpoint was saved with
+    (``load_state_dict`` restores the parameter groups' ``fused`` / ``foreach`` flags), so a
+    checkpoint of either loads."""
     params = list(model.parameters())
     try:
         return torch.optim.Adam(params, lr=config.lr, weight_decay=config.weight_decay, fused=True)

@@ -53,3 +53,53 @@ def test_ablation_seeds_errors_name_the_input(tmp_path):
         s.load([f"0={c}"])
     with pytest.raises(SystemExit, match="'mha-jam' is in 1 seed"):
         s.pool(s.load([f"0={a}"]), ["mha-jam"])
+
+
+def _pooled(tmp_path, name: str, seeds: dict[int, dict[str, float]]) -> Path:
+    """A seeds.json of ablation_seeds from per-seed reports {seed: {variant: x}}."""
+    s = _script("ablation_seeds")
+    specs = []
+    for seed, rows in seeds.items():
+        f = tmp_path / f"{name}-{seed}.json"
+        f.write_text(json.dumps({m: _row(x) for m, x in rows.items()}))
+        specs.append(f"{seed}={f}")
+    out = tmp_path / f"{name}.json"
+    out.write_text(json.dumps(s.pool(s.load(specs), ["mha-jam", "mha-m"])))
+    return out
+
+
+def test_ablation_budgets_sets_budgets_side_by_side(tmp_path):
+    b = _script("ablation_budgets")
+    short = _pooled(tmp_path, "short", {0: {"mha-jam": 2.0, "mha-m": 1.0}, 1: {"mha-jam": 2.2, "mha-m": 1.2}})
+    long_ = _pooled(tmp_path, "long", {0: {"mha-jam": 0.8, "mha-m": 0.9}, 1: {"mha-jam": 0.9, "mha-m": 1.0}})
+    budgets = b.load([f"2012={long_}", f"800={short}"])
+    assert list(budgets) == [800, 2012]  # ordered by steps, not as given
+    md = b.markdown(budgets)
+    assert "| mha-jam | 2.100 (0.141) | **0.850 (0.071)** |" in md  # the best mean of each budget in bold
+    assert "| mha-m | **1.100 (0.141)** | 0.950 (0.071) |" in md
+    assert "- ranked at 800 steps: mha-m, mha-jam" in md and "- ranked at 2012 steps: mha-jam, mha-m" in md
+    img = b.figure(budgets)
+    assert img.dtype.name == "uint8" and img.shape[2] == 3 and img.shape[1] == 5 * 300  # one panel a metric
+
+
+def test_ablation_budgets_errors_name_the_input(tmp_path):
+    b = _script("ablation_budgets")
+    a = _pooled(tmp_path, "a", {0: {"mha-jam": 1.0, "mha-m": 1.0}, 1: {"mha-jam": 1.0, "mha-m": 1.0}})
+    with pytest.raises(SystemExit, match="is not STEPS=SEEDS.json"):
+        b.load([str(a)])
+    with pytest.raises(SystemExit, match="is not STEPS=SEEDS.json"):
+        b.load([f"0={a}"])
+    with pytest.raises(SystemExit, match="budget 800 is given twice"):
+        b.load([f"800={a}", f"800={a}"])
+    with pytest.raises(SystemExit, match="cannot read"):
+        b.load([f"800={tmp_path / 'missing.json'}"])
+    raw = tmp_path / "raw.json"
+    raw.write_text(json.dumps({"mha-jam": _row(1.0)}))  # a table1.json, not a pooled report
+    with pytest.raises(SystemExit, match="is not a report of scripts/ablation_seeds.py"):
+        b.load([f"800={raw}"])
+    other = json.loads(a.read_text())
+    del other["models"]["mha-m"]
+    c = tmp_path / "c.json"
+    c.write_text(json.dumps(other))
+    with pytest.raises(SystemExit, match="budget 2012 has models mha-jam; budget 800 has mha-jam, mha-m"):
+        b.load([f"800={a}", f"2012={c}"])

@@ -56,7 +56,9 @@ def line_panels(panels: Sequence[tuple[str, str]], series: dict[str, dict[str, f
         for x in xs:
             if len(xs) <= 8 or x in (xs[0], xs[-1]) or x % 5 == 0:
                 u, v = px(x, ylo)
-                cv2.putText(img, str(x), (u - 5, v + 16), font, 0.38, black, 1, cv2.LINE_AA)
+                tw = cv2.getTextSize(str(x), font, 0.38, 1)[0][0]  # centred under its tick, inside the panel
+                u = min(max(u - tw // 2, x0 + 2), x0 + W - tw - 2)
+                cv2.putText(img, str(x), (u, v + 16), font, 0.38, black, 1, cv2.LINE_AA)
         cv2.putText(img, xlabel, (x0 + W // 2, H - 8), font, 0.45, black, 1, cv2.LINE_AA)
         for i, s in enumerate(series):
             pts = np.array([px(x, series[s][pattern.format(x)]) for x in xs], np.int32)

@@ -77,7 +77,8 @@ def figure(budgets: dict[int, dict]):
     series = {m: {f"{k}@{s}": r["models"][m][k]["mean"] for s, r in budgets.items() for k in first["metrics"]}
               for m in first["models"]}
     panels = [(k, f"{k}@{{}}") for k in first["metrics"]]
-    return line_panels(panels, series, list(budgets), panel_size=(300, 300), xlabel="training steps")
+    # fitted y axes: the variants differ by a few percent of their level
+    return line_panels(panels, series, list(budgets), panel_size=(300, 300), xlabel="training steps", from_zero=False)
 
 
 def main() -> None:

@@ -4,6 +4,7 @@ import importlib.util
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -103,3 +104,15 @@ def test_ablation_budgets_errors_name_the_input(tmp_path):
     c.write_text(json.dumps(other))
     with pytest.raises(SystemExit, match="budget 2012 has models mha-jam; budget 800 has mha-jam, mha-m"):
         b.load([f"800={a}", f"2012={c}"])
+
+
+@pytest.mark.parametrize("from_zero", [True, False])
+def test_line_panels_fits_the_y_axis_when_asked(from_zero):
+    """Two points 5% apart: from 0 they sit a few pixels apart, on a fitted axis most of the panel."""
+    from training.plots import PALETTE, line_panels
+
+    img = line_panels([("m", "m@{}")], {"a": {"m@1": 10.0, "m@2": 10.5}}, [1, 2], panel_size=(300, 300),
+                      from_zero=from_zero)
+    rows = np.nonzero((img == PALETTE[0]).all(-1)[:300].any(1))[0]
+    spread = rows.max() - rows.min()
+    assert (spread < 30) if from_zero else (spread > 100)

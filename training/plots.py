@@ -25,11 +25,12 @@ def _nice_ticks(lo: float, hi: float, n: int = 5) -> list[float]:
 
 
 def line_panels(panels: Sequence[tuple[str, str]], series: dict[str, dict[str, float]], xs: Sequence[int],
-                panel_size: tuple[int, int] = (420, 320), xlabel: str = "k") -> np.ndarray:
+                panel_size: tuple[int, int] = (420, 320), xlabel: str = "k", from_zero: bool = True) -> np.ndarray:
     """RGB uint8 image of side-by-side panels. ``panels``: (title, key pattern with ``{}`` for x);
     ``series``: name -> {key: value}; each panel plots ``series[name][pattern.format(x)]`` against x,
     with a shared legend below. Every x is labelled where there are at most 8, else the ends and
-    the multiples of 5."""
+    the multiples of 5. Each y axis starts at 0 unless ``from_zero=False``, which fits it to the
+    panel's values (for series whose differences are small beside their level)."""
     import cv2
 
     W, H = panel_size
@@ -40,7 +41,11 @@ def line_panels(panels: Sequence[tuple[str, str]], series: dict[str, dict[str, f
     for p, (title, pattern) in enumerate(panels):
         x0 = p * W
         vals = [series[s][pattern.format(x)] for s in series for x in xs]
-        ticks = _nice_ticks(min(0.0, min(vals)), max(vals) * 1.05 if max(vals) > 0 else 1.0)
+        if from_zero:
+            ticks = _nice_ticks(min(0.0, min(vals)), max(vals) * 1.05 if max(vals) > 0 else 1.0)
+        else:
+            pad = 0.05 * (max(vals) - min(vals)) or 0.05 * abs(max(vals)) or 1.0
+            ticks = _nice_ticks(min(vals) - pad, max(vals) + pad)
         ylo, yhi = ticks[0], ticks[-1]
 
         def px(x, y, x0=x0, ylo=ylo, yhi=yhi):

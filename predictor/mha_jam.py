@@ -75,7 +75,7 @@ from __future__ import annotations
 import math
 import statistics
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import ClassVar
 
 import torch
@@ -90,10 +90,15 @@ from .losses import BEST_MODES, best_mode_losses, gaussian_params, offroad_dista
 
 __all__ = ["MHAJAMConfig", "MHAAConfig", "MHAMConfig", "MHASAMConfig", "MHAJAHConfig",
            "MHAJAMOffroadConfig", "MHAJAM", "GridAttention", "VARIANTS", "PAPER_OVERRIDES", "probe_bf16",
-           "social_tensor", "SparseCells", "resample_to_grid", "resampling_matrix"]
+           "social_tensor", "SparseCells", "resample_to_grid", "resampling_matrix", "SCENE_CHANNELS"]
 
 _CONTEXTS = ("joint", "agents", "map", "separate")
 _DECODERS = ("lstm", "mlp")
+_MAP_LAYERS = ("all", "scene")
+#: the raster's static scene channels come first (``envs.raster.CHANNELS``: drivable, lane
+#: direction, crosswalk, sidewalk, vehicle and pedestrian signals; then target, vehicles,
+#: pedestrians); a test checks this against ``envs.raster``, which predictor/ does not import
+SCENE_CHANNELS = 6
 
 #: model-config overrides that give the paper's setup (use with a 0.1 m/px dataset raster:
 #: ``TrainConfig.raster = {"meters_per_pixel": 0.1}``)
@@ -199,6 +204,15 @@ class MHAJAMConfig(ConfigBase):
     the short ``val`` runs of ``cls_weight``, against 3.72 / 1.99 / 1.31 with the default."""
     extent_m: tuple[float, float, float] = (40.0, 10.0, 25.0)
     """(ahead, behind, side) of the raster in m, to read the distance map (must be the dataset's)."""
+    map_layers: str = "all"
+    """Which raster channels the map encoder reads. ``all``: every channel (``backbone.in_channels``),
+    the agents' boxes with their faded history included, as MTP reads them. ``scene``: the paper's
+    map, the static scene only (its Section III: "road geometry, drivable area, lane structure and
+    direction of motion along each lane, locations of sidewalks and crosswalks"), here the first
+    :data:`SCENE_CHANNELS` channels (drivable, lane direction, crosswalk, sidewalk and the two
+    signal layers); the agents then reach the model only through the social tensor, and MHA-M sees
+    no agent at all, as the paper's cue ablation means it to. Every committed result so far was
+    trained with ``all``."""
 
     _nested: ClassVar[dict[str, type]] = {"backbone": BackboneConfig}
     #: fields each registered variant fixes (name -> value); this class is mha-jam's config, the
@@ -245,6 +259,11 @@ class MHAJAMConfig(ConfigBase):
                 and e[0] > 0 and e[1] >= 0 and e[2] > 0 and e[0] + e[1] > 0):
             _fail(cn, "extent_m", f"must be (ahead > 0, behind >= 0, side > 0) in m, got {e!r}")
         object.__setattr__(self, "extent_m", tuple(float(x) for x in e))
+        if self.map_layers not in _MAP_LAYERS:
+            _fail(cn, "map_layers", f"{self.map_layers!r} is not one of {', '.join(_MAP_LAYERS)}")
+        if self.map_layers == "scene" and self.backbone.in_channels <= SCENE_CHANNELS:
+            _fail(cn, "map_layers", f"'scene' reads the first {SCENE_CHANNELS} of the raster's channels, but "
+                  f"backbone.in_channels is {self.backbone.in_channels}: a raster with agent channels has 9")
         for n, v in self._fixed.items():
             if getattr(self, n) != v:
                 _fail(cn, n, f"is {v!r} in this variant (got {getattr(self, n)!r}); choose the model whose "
@@ -535,7 +554,8 @@ class MHAJAM(nn.Module):
         Ch, L, d = c.encoder_hidden, c.modes, c.head_dim
         Cm = 0
         if self.uses_map:
-            self.backbone = RasterBackbone(c.backbone)
+            self.backbone = RasterBackbone(c.backbone if c.map_layers == "all"
+                                           else replace(c.backbone, in_channels=SCENE_CHANNELS))
             Cm = self.backbone.out_channels + (2 if c.map_coordinates else 0)
         self.map_channels = Cm
         self._coords: dict = {}  # (h, w), dtype, device -> [h w, 2] cell centres (not state)
@@ -592,6 +612,8 @@ class MHAJAM(nn.Module):
         resampling matrix U [M N, h w] to the grid (None when the CNN's map is the grid)."""
         c = self.config
         r = batch["raster"]
+        if c.map_layers == "scene":
+            r = r[:, :SCENE_CHANNELS]
         if c.input_size is not None and tuple(r.shape[-2:]) != c.input_size:
             x = r.float().mul_(1.0 / 255.0) if r.dtype == torch.uint8 else r
             r = F.interpolate(x, size=c.input_size, mode="area")

@@ -10,6 +10,7 @@ import torch
 from predictor.losses import best_mode_losses, bivariate_nll, gaussian_params, offroad_distance
 from predictor.mha_jam import (
     MHAJAM,
+    SCENE_CHANNELS,
     VARIANTS,
     GridAttention,
     MHAJAMConfig,
@@ -674,3 +675,37 @@ def test_mlp_decoder_gives_every_mode_and_step_its_own_gaussian_and_trains():
     assert losses[1] < losses[0]
     with pytest.raises(ValueError, match="decoder"):
         small(decoder="gru")
+
+
+def test_scene_map_layers_read_the_static_scene_only():
+    """``map_layers='scene'`` (the paper's map): the map encoder reads the raster's static scene
+    channels only, so redrawing the agents' boxes changes nothing, and MHA-M then sees no agent at
+    all; with ``all`` the same change moves the prediction."""
+    from envs.raster import CH_TARGET, CHANNELS
+
+    assert SCENE_CHANNELS == CH_TARGET == CHANNELS.index("target")  # the scene layers come first
+    b = batch()
+    moved = {**b, "raster": b["raster"].clone()}
+    moved["raster"][:, SCENE_CHANNELS:] = torch.randint(0, 256, moved["raster"][:, SCENE_CHANNELS:].shape,
+                                                        generator=torch.Generator().manual_seed(1), dtype=torch.uint8)
+    no_agents = {**b, "neighbour_class": torch.full_like(b["neighbour_class"], -1)}
+    for name in ("mha-jam", "mha-m", "mha-sam"):
+        m = small(name, map_layers="scene").eval()
+        assert m.backbone.config.in_channels == SCENE_CHANNELS
+        with torch.no_grad():
+            out, out_moved = m(b), m(moved)
+            check_out(out, 3)
+            torch.testing.assert_close(out_moved["gauss"], out["gauss"], atol=0, rtol=0)
+            if name == "mha-m":  # neither the boxes nor the social tensor reach it
+                torch.testing.assert_close(m(no_agents)["gauss"], out["gauss"], atol=0, rtol=0)
+        full = small(name).eval()
+        with torch.no_grad():
+            assert not torch.allclose(full(moved)["gauss"], full(b)["gauss"])
+    m = small("mha-jam", map_layers="scene")
+    loss = m.loss(m(b), b)["loss"]
+    loss.backward()
+    assert m.backbone.stem[0].weight.grad.shape[1] == SCENE_CHANNELS
+    with pytest.raises(ValueError, match="map_layers.*not one of"):
+        small(map_layers="static")
+    with pytest.raises(ValueError, match="map_layers.*in_channels is 6"):
+        small(map_layers="scene", backbone={**SMALL.get("backbone", {}), "in_channels": 6})

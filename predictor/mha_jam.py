@@ -212,9 +212,10 @@ class MHAJAMConfig(ConfigBase):
     :data:`SCENE_CHANNELS` channels (drivable, lane direction, crosswalk, sidewalk and the two
     signal layers); the agents then reach the model only through the social tensor, and MHA-M sees
     no agent at all, as the paper's cue ablation means it to. Every committed result was trained
-    with ``all`` except ``results/nuscenes/ablation-2epochs-scene``: there, at 2 epochs, ``scene``
+    with ``all`` except ``results/nuscenes/ablation-{2,4}epochs-scene``: at 2 epochs ``scene``
     widened MHA-JAM's minADE_5 lead over MHA-M from 0.04 to 0.12 m but left the number of metrics
-    it leads on unchanged, so the default stays ``all``."""
+    it leads on unchanged; at 4 epochs MHA-M, without any agent, led on 9 of 11. The default stays
+    ``all``."""
 
     _nested: ClassVar[dict[str, type]] = {"backbone": BackboneConfig}
     #: fields each registered variant fixes (name -> value); this class is mha-jam's config, the

@@ -1,3 +1,4 @@
+import io
 import json
 import os
 import subprocess
@@ -13,7 +14,17 @@ from predictor.registry import build_model
 from training.cli import main as jam
 from training.datagen import generate, preset_config
 from training.evaluate import KS, TABLE1_METRICS, evaluate
-from training.train import CheckpointError, dataset_fingerprint, load_checkpoint, load_run, train, train_config
+from training.train import (
+    CheckpointError,
+    TrainConfig,
+    dataset_fingerprint,
+    load_checkpoint,
+    load_optimizer_state,
+    load_run,
+    make_optimizer,
+    train,
+    train_config,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = {"split_sizes": (96, 32, 32, 16), "episodes_per_shard": 1, "episode_s": 12.0, "seen_layouts": 2,
@@ -79,6 +90,40 @@ def test_mtp_trains_checkpoints_and_resumes_exactly(data, tmp_path, monkeypatch)
     # the run's model loads and predicts
     model, ck = load_run(tmp_path / "cut")
     assert ck["model_name"] == "mtp" and not model.training
+
+
+def test_a_fused_adam_state_resumes_on_the_kernel_chosen_for_this_device():
+    """A checkpoint saved with the fused Adam loads into a non-fused optimizer (a device or torch
+    without the fused kernel) without bringing the fused flag along, and steps as the fused one."""
+    torch.manual_seed(0)
+    model = build_model("mtp", {"hidden": 16, "backbone": {"widths": [8, 8, 16]}})
+    params = list(model.parameters())
+    fused = make_optimizer(model, TrainConfig())
+    assert fused.param_groups[0]["fused"] is True
+    for _ in range(2):
+        fused.zero_grad()
+        sum((p * p).sum() for p in params).backward()
+        fused.step()
+    buf = io.BytesIO()  # through a file, as a checkpoint: state_dict() shares the live step tensors
+    torch.save(fused.state_dict(), buf)
+    buf.seek(0)
+    saved = torch.load(buf)
+    twin = [p.detach().clone().requires_grad_() for p in params]
+    plain = torch.optim.Adam(twin, lr=1.0, foreach=True)  # lr and moments must come from the checkpoint
+    load_optimizer_state(plain, saved)
+    g = plain.param_groups[0]
+    assert not g["fused"] and g["foreach"] is True and g["lr"] == fused.param_groups[0]["lr"]
+    assert saved["param_groups"][0]["fused"] is True  # the checkpoint itself is left as it was
+    for opt, ps in ((fused, params), (plain, twin)):
+        opt.zero_grad()
+        sum((p * p).sum() for p in ps).backward()
+        opt.step()
+    for a, b in zip(params, twin, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-7)
+    with pytest.raises(CheckpointError, match="param_groups"):
+        load_optimizer_state(plain, {"state": {}})
+    with pytest.raises(CheckpointError, match="2 parameter groups"):
+        load_optimizer_state(plain, dict(saved, param_groups=saved["param_groups"] * 2))
 
 
 def test_resume_refuses_wrong_model_or_config(data, tmp_path):

@@ -62,7 +62,7 @@ from .distributed import Dist, init_distributed, resolve_device, use_bf16
 
 __all__ = ["train", "TrainConfig", "TRAIN_PRESETS", "train_config", "load_checkpoint", "load_run", "CheckpointError",
            "CHECKPOINT_FORMAT", "VAL_KS", "RESUMABLE_CHANGES", "dataset_fingerprint", "resolve_device",
-           "make_optimizer"]
+           "make_optimizer", "load_optimizer_state"]
 
 
 def make_optimizer(model: torch.nn.Module, config: TrainConfig) -> torch.optim.Adam:
@@ -71,14 +71,30 @@ def make_optimizer(model: torch.nn.Module, config: TrainConfig) -> torch.optim.A
     step of MHA-JAM's 48 tensors (1.46M parameters) takes 1.2 ms fused, 3.8 ms with ``foreach`` and
     6.7 ms in the per-tensor loop; MTP's 31 tensors 0.5 / 1.5 / 2.1 ms. The same update as the
     loop, equal to float rounding (parameters differ by ~1e-8 after a few steps, so a run is not
-    bit for bit the earlier code's). A resumed run keeps the kernel its checkpoint was saved with
-    (``load_state_dict`` restores the parameter groups' ``fused`` / ``foreach`` flags), so a
-    checkpoint of either loads."""
+    bit for bit the earlier code's). A resumed run keeps the kernel chosen here for its own device
+    (:func:`load_optimizer_state`), so a checkpoint of either loads anywhere."""
     params = list(model.parameters())
     try:
         return torch.optim.Adam(params, lr=config.lr, weight_decay=config.weight_decay, fused=True)
     except RuntimeError:  # a device without the fused kernel
         return torch.optim.Adam(params, lr=config.lr, weight_decay=config.weight_decay, foreach=True)
+
+
+def load_optimizer_state(opt: torch.optim.Optimizer, saved: dict) -> None:
+    """``opt.load_state_dict(saved)``, keeping ``opt``'s own kernel flags (``fused``, ``foreach``).
+    A plain ``load_state_dict`` restores the saved parameter groups' flags, so a checkpoint written
+    with the fused Adam (CUDA, or the CPU from torch 2.4) would fail at its first step where this
+    device or torch has no fused kernel. The flags choose the implementation, not the update: the
+    moments, the step counts and the hyperparameters all come from ``saved``. The flags are
+    replaced before loading, so the step counts are placed as this kernel needs them."""
+    groups = saved.get("param_groups") if isinstance(saved, dict) else None
+    if not isinstance(groups, list):
+        raise CheckpointError("the checkpoint's optimizer_state has no param_groups list")
+    if len(groups) != len(opt.param_groups):
+        raise CheckpointError(f"the checkpoint's optimizer_state has {len(groups)} parameter groups, the "
+                              f"optimizer {len(opt.param_groups)}")
+    own = [{k: g[k] for k in ("fused", "foreach") if k in g} for g in opt.param_groups]
+    opt.load_state_dict(dict(saved, param_groups=[dict(g, **f) for g, f in zip(groups, own, strict=True)]))
 
 
 def _lr_factor(cfg: TrainConfig, step: int, steps_per_epoch: int, horizon: int) -> float:
@@ -213,7 +229,7 @@ def train(data: str | os.PathLike, model_name: str, config: TrainConfig, out: st
     state = {"epoch": 0, "step": 0, "best": math.inf, "best_epoch": -1, "bad_epochs": 0, "history": [],
              "schedule_epochs": config.epochs}
     if ck is not None:
-        opt.load_state_dict(ck["optimizer_state"])
+        load_optimizer_state(opt, ck["optimizer_state"])
         state.update({k: ck["state"][k] for k in state})
         torch.set_rng_state(ck["rng_torch"])
 

@@ -2,10 +2,12 @@
 variant's mean (and seed standard deviation) at each budget, the variants ranked at each budget, and
 a figure of the means against the budget. Writes a PNG and a Markdown file.
 
-    python scripts/ablation_budgets.py OUT.png OUT.md STEPS=SEEDS.json [STEPS=SEEDS.json ...]
+    python scripts/ablation_budgets.py OUT.png OUT.md STEPS=SEEDS.json [STEPS=SEEDS.json ...] [--models A,B]
 
 Each SEEDS.json is the pooled report of ``scripts/ablation_seeds.py``; STEPS is the optimizer steps
-each of its runs was trained for. Every budget must hold the same variants and metrics.
+each of its runs was trained for. Every budget must hold the same metrics, and the same variants;
+with ``--models``, every budget must hold those variants, and only they are compared (a longer
+budget trained for a few variants only sets beside the shorter budgets' full sweeps).
 """
 
 from __future__ import annotations
@@ -22,8 +24,10 @@ from training.media import write_png  # noqa: E402
 from training.plots import line_panels  # noqa: E402
 
 
-def load(specs: list[str]) -> dict[int, dict]:
-    """steps -> pooled report, from ``STEPS=PATH`` arguments; the budgets must match in variants and metrics."""
+def load(specs: list[str], models: list[str] | None = None) -> dict[int, dict]:
+    """steps -> pooled report, from ``STEPS=PATH`` arguments; the budgets must match in variants and metrics.
+    ``models``: compare only these variants (each budget must hold every one; the others are dropped
+    from the reports returned, their rankings included)."""
     out: dict[int, dict] = {}
     for spec in specs:
         steps, sep, path = spec.partition("=")
@@ -37,6 +41,13 @@ def load(specs: list[str]) -> dict[int, dict]:
             raise SystemExit(f"ablation_budgets: cannot read {path!r}: {e}") from e
         if not isinstance(rep, dict) or not {"models", "metrics"} <= set(rep):
             raise SystemExit(f"ablation_budgets: {path!r} is not a report of scripts/ablation_seeds.py")
+        if models is not None:
+            missing = [m for m in models if m not in rep["models"]]
+            if missing:
+                raise SystemExit(f"ablation_budgets: {path!r} (budget {int(steps)}) has no variant "
+                                 f"{', '.join(missing)}; it has {', '.join(rep['models'])}")
+            rep = {**rep, "models": {m: rep["models"][m] for m in models},
+                   "ranking": {k: [m for m in r if m in models] for k, r in rep.get("ranking", {}).items()}}
         out[int(steps)] = rep
     if not out:
         raise SystemExit("ablation_budgets: no budget given")
@@ -86,8 +97,14 @@ def main() -> None:
     ap.add_argument("png", type=Path)
     ap.add_argument("md", type=Path)
     ap.add_argument("reports", nargs="+", help="STEPS=SEEDS.json")
+    ap.add_argument("--models", help="comma-separated variants to compare (default: all, the same at every budget)")
     args = ap.parse_args()
-    budgets = load(args.reports)
+    models = None
+    if args.models is not None:
+        models = [m.strip() for m in args.models.split(",") if m.strip()]
+        if not models or len(set(models)) != len(models):
+            raise SystemExit(f"ablation_budgets: --models {args.models!r} must name distinct variants")
+    budgets = load(args.reports, models)
     md = markdown(budgets)
     write_png(args.png, figure(budgets))
     _atomic_write_bytes(args.md, md.encode())

@@ -65,7 +65,7 @@ def _pooled(tmp_path, name: str, seeds: dict[int, dict[str, float]]) -> Path:
         f.write_text(json.dumps({m: _row(x) for m, x in rows.items()}))
         specs.append(f"{seed}={f}")
     out = tmp_path / f"{name}.json"
-    out.write_text(json.dumps(s.pool(s.load(specs), ["mha-jam", "mha-m"])))
+    out.write_text(json.dumps(s.pool(s.load(specs), list(next(iter(seeds.values()))))))
     return out
 
 
@@ -104,6 +104,25 @@ def test_ablation_budgets_errors_name_the_input(tmp_path):
     c.write_text(json.dumps(other))
     with pytest.raises(SystemExit, match="budget 2012 has models mha-jam; budget 800 has mha-jam, mha-m"):
         b.load([f"800={a}", f"2012={c}"])
+
+
+def test_ablation_budgets_compares_the_variants_asked_for(tmp_path):
+    """A longer budget trained for two of three variants sets beside the full sweep with --models; a
+    variant a budget lacks is named, never dropped."""
+    b = _script("ablation_budgets")
+    sweep = _pooled(tmp_path, "sweep", {0: {"mha-jam": 2.0, "mha-m": 1.0, "mha-sam": 0.5},
+                                        1: {"mha-jam": 2.2, "mha-m": 1.2, "mha-sam": 0.7}})
+    pair = _pooled(tmp_path, "pair", {0: {"mha-jam": 0.8, "mha-m": 0.9}, 1: {"mha-jam": 0.9, "mha-m": 1.0}})
+    with pytest.raises(SystemExit, match="budget 4024 has models mha-jam, mha-m; budget 2012 has"):
+        b.load([f"2012={sweep}", f"4024={pair}"])
+    budgets = b.load([f"2012={sweep}", f"4024={pair}"], ["mha-jam", "mha-m"])
+    md = b.markdown(budgets)
+    assert "mha-sam" not in md  # the best at 2012 steps among the two asked for is mha-m, not mha-sam
+    assert "| mha-m | **1.100 (0.141)** | 0.950 (0.071) |" in md
+    assert "- ranked at 2012 steps: mha-m, mha-jam" in md
+    assert b.figure(budgets).shape[1] == 5 * 300
+    with pytest.raises(SystemExit, match=r"budget 4024\) has no variant mha-sam; it has mha-jam, mha-m"):
+        b.load([f"2012={sweep}", f"4024={pair}"], ["mha-jam", "mha-sam"])
 
 
 @pytest.mark.parametrize("from_zero", [True, False])

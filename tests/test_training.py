@@ -631,3 +631,51 @@ def test_the_paper_preset_gives_mha_jam_the_papers_trunk_and_input():
     assert train_config("paper", "mtp").model == {"backbone": {"kind": "resnet50"}}  # other families untouched
     # an explicit setting still wins over the preset's
     assert train_config("paper", "mha-jam", model={"input_size": [448, 448]}).model["input_size"] == [448, 448]
+
+
+def test_drop_agents_clears_the_agents_and_only_them(data):
+    from envs.raster import CHANNELS
+    from training.dataset import PredictionDataset, drop_agents
+
+    ds = PredictionDataset(data, "test")
+    batch = ds.__getitems__(list(range(len(ds))))
+    assert bool((batch["neighbour_class"] >= 0).any())  # the fixture has neighbours to drop
+    before = {k: v.clone() for k, v in batch.items()}
+    out = drop_agents(batch)
+    for k, v in batch.items():  # the batch given is untouched
+        assert torch.equal(v, before[k]), k
+    assert bool((out["neighbour_class"] == -1).all()) and not bool(out["neighbour_mask"].any())
+    assert bool((out["neighbour_cell"] == -1).all()) and not bool(out["neighbours"].any())
+    agents = [CHANNELS.index("vehicles"), CHANNELS.index("pedestrians")]
+    assert bool(batch["raster"][:, agents].any()) and not bool(out["raster"][:, agents].any())
+    keep = [i for i in range(len(CHANNELS)) if i not in agents]  # the target, the scene, the signals
+    assert torch.equal(out["raster"][:, keep], batch["raster"][:, keep])
+    for k in ("history", "future", "distance", "maneuver", "agent_class"):
+        assert torch.equal(out[k], batch[k]), k
+    with pytest.raises(KeyError, match="neighbour_cell"):
+        drop_agents({k: v for k, v in batch.items() if k != "neighbour_cell"})
+
+
+def test_agent_reliance_probe_changes_only_the_models_that_read_agents(data, tmp_path):
+    """MHA-M on the scene map sees no agent, so it scores the same without them; MHA-JAM reads them
+    through the social tensor, so it does not; cv reads the target's history only."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("agent_reliance", ROOT / "scripts" / "agent_reliance.py")
+    ar = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(ar)
+    cfg = {"model": {"hidden": 16, "modes": 4, "map_layers": "scene", "backbone": {"widths": [8, 8, 16]}}}
+    runs = tmp_path / "runs"
+    for name in ("mha-m", "mha-jam"):
+        train(data, name, _cfg(epochs=1, **cfg), runs / name, progress=False)
+    rep = ar.reliance(data, ["cv", str(runs / "mha-m"), str(runs / "mha-jam")], tmp_path / "out", workers=0,
+                      progress=False)
+    t = rep["table"]
+    assert all(v["change"] == 0 for v in t["cv"].values())
+    assert all(v["change"] == 0 for v in t["mha-m"].values())
+    assert any(abs(v["change"]) > 1e-6 for v in t["mha-jam"].values())
+    assert 0 < rep["instances_with_a_neighbour"] <= 1
+    md = (tmp_path / "out" / "agent_reliance.md").read_text()
+    assert "Unchanged on every metric (the model reads no agent): cv, mha-m" in md
+    for sub in ("as_given", "without_agents"):
+        assert json.loads((tmp_path / "out" / sub / "table1.json").read_text()).keys() == t.keys()

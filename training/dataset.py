@@ -14,11 +14,11 @@ import torch
 
 from envs.config import LayoutConfig, RasterConfig
 from envs.layout import cached_layout
-from envs.raster import Rasterizer
+from envs.raster import CHANNELS, Rasterizer
 
 from .datagen import SPLITS, ManifestError, _sha256, load_manifest
 
-__all__ = ["PredictionDataset", "collate", "grid_cells", "render_from_tracks", "FLIP_REMOVED"]
+__all__ = ["PredictionDataset", "collate", "drop_agents", "grid_cells", "render_from_tracks", "FLIP_REMOVED"]
 
 #: the error for the removed flip augmentation (also for a training config that still sets it)
 FLIP_REMOVED = ("augment_flip was removed: mirroring a keep-right world gives keep-left traffic, a sample this "
@@ -281,6 +281,28 @@ def _batch_buffer(fields: dict[str, tuple[tuple[int, ...], torch.dtype]], shared
         buf = torch.empty(total, dtype=torch.uint8)
     return {k: buf[offsets[k]:offsets[k] + int(np.prod(shape)) * dtype.itemsize].view(dtype).view(shape)
             for k, (shape, dtype) in fields.items()}
+
+
+def drop_agents(batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """A copy of ``batch`` with every surrounding agent removed from the models' inputs: no
+    neighbour is valid (``neighbour_class`` -1, ``neighbour_mask`` and ``neighbour_cell`` cleared,
+    their tracks zeroed) and the raster's ``vehicles`` and ``pedestrians`` layers are empty. The
+    target (its history, its box in the ``target`` layer), the static scene, the signals and the
+    ground truth are untouched, and so is ``batch``. A probe of how much a model relies on the
+    agents: one that ignores them predicts the same from either batch."""
+    missing = [k for k in ("neighbours", "neighbour_mask", "neighbour_class", "neighbour_cell") if k not in batch]
+    if missing:
+        raise KeyError(f"drop_agents: the batch has no {', '.join(missing)} (not a PredictionDataset batch)")
+    out = dict(batch)
+    out["neighbours"] = torch.zeros_like(batch["neighbours"])
+    out["neighbour_mask"] = torch.zeros_like(batch["neighbour_mask"])
+    out["neighbour_class"] = torch.full_like(batch["neighbour_class"], -1)
+    out["neighbour_cell"] = torch.full_like(batch["neighbour_cell"], -1)
+    if "raster" in batch:
+        r = batch["raster"].clone()
+        r[:, [CHANNELS.index("vehicles"), CHANNELS.index("pedestrians")]] = 0
+        out["raster"] = r
+    return out
 
 
 def collate(items: list[dict[str, torch.Tensor]] | dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import json
 import os
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -127,9 +128,14 @@ class _Indexed(torch.utils.data.Dataset):
 
 def evaluate(data: str | os.PathLike, models: list[str], out: str | os.PathLike, *, split: str = "test",
              runs: str | os.PathLike = "runs", device: str = "cpu", batch_size: int = 64, workers: int = 2,
-             max_instances: int = 0, progress: bool = True, ks: tuple[int, ...] = KS) -> dict[str, Any]:
+             max_instances: int = 0, progress: bool = True, ks: tuple[int, ...] = KS,
+             batch_transform: Callable[[dict[str, torch.Tensor]], dict[str, torch.Tensor]] | None = None,
+             ) -> dict[str, Any]:
     """Score ``models`` on ``split`` and write the report into ``out``; returns the report dict.
-    ``ks``: the k of the curves (default 1..15; Table I needs 1, 5, 10 and 15)."""
+    ``ks``: the k of the curves (default 1..15; Table I needs 1, 5, 10 and 15).
+    ``batch_transform``: applied to every batch before the models see it (a probe such as
+    :func:`training.dataset.drop_agents`); the ground truth and the off-road check keep the
+    untransformed batch's instances."""
     from tqdm import tqdm
 
     if split not in SPLITS:
@@ -169,6 +175,8 @@ def evaluate(data: str | os.PathLike, models: list[str], out: str | os.PathLike,
                           dynamic_ncols=True):
             gt = batch["future"].numpy()
             idx = batch["index"].numpy()
+            if batch_transform is not None:
+                batch = batch_transform(batch)
             for e in group:
                 o = e.predict(batch)
                 # rank by logits where a model has them: a float32 softmax over many modes can round to ties

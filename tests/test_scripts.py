@@ -135,3 +135,30 @@ def test_line_panels_fits_the_y_axis_when_asked(from_zero):
     rows = np.nonzero((img == PALETTE[0]).all(-1)[:300].any(1))[0]
     spread = rows.max() - rows.min()
     assert (spread < 30) if from_zero else (spread > 100)
+
+
+def test_interaction_probe_sets_each_future_against_the_target_alone():
+    """The untouched copy of the world replays the ground truth (probe() raises otherwise); alone, the
+    target keeps the world to itself: nobody else is active and nobody arrives."""
+    from envs.world import World
+    from training.datagen import preset_config
+
+    ip = _script("interaction_probe")
+    rep = ip.probe("small", "test", episodes=2, progress=False)
+    assert rep["all"]["instances"] > 0 and rep["replay_max_fde_m"] < 1e-3
+    above = [rep["all"]["fraction_fde_above_m"][str(t)] for t in ip.THRESHOLDS_M]
+    assert all(0 <= a <= 1 for a in above) and above == sorted(above, reverse=True)
+    assert sum(s["instances"] for s in rep["by_maneuver"].values()) == rep["all"]["instances"]
+    assert "| all |" in ip.markdown(rep)
+    cfg = preset_config("small")
+    w = World(cfg.world.replace(layout=ip.layout_pools(cfg)[0][0]), seed=3)
+    w.step(200)
+    busy = np.flatnonzero(w.active[: w.V])
+    assert len(busy) >= 2 and int(w.active.sum()) > 1
+    slot = int(busy[0])
+    ip._alone(w, slot)
+    for _ in range(40):
+        assert np.flatnonzero(w.active).tolist() in ([slot], [])
+        w.step(5)
+    with pytest.raises(ValueError, match="--episodes must be >= 1"):
+        ip.probe("small", "test", episodes=0, progress=False)

@@ -679,3 +679,5 @@ def test_agent_reliance_probe_changes_only_the_models_that_read_agents(data, tmp
     assert "Unchanged on every metric (the model reads no agent): cv, mha-m" in md
     for sub in ("as_given", "without_agents"):
         assert json.loads((tmp_path / "out" / sub / "table1.json").read_text()).keys() == t.keys()
+    assert "went through `drop_agents`" in (tmp_path / "out" / "without_agents" / "table1.md").read_text()
+    assert "went through" not in (tmp_path / "out" / "as_given" / "table1.md").read_text()

@@ -188,6 +188,8 @@ def evaluate(data: str | os.PathLike, models: list[str], out: str | os.PathLike,
     per = {name: {k: np.concatenate(v) for k, v in d.items()} for name, d in per.items()}
     maneuver = base.inst["maneuver"][:n]
     report = _report(base, split, n, [e.name for e in entries], per, maneuver)
+    if batch_transform is not None:  # the report says its inputs were not the dataset's own
+        report["batch_transform"] = getattr(batch_transform, "__name__", repr(batch_transform))
     _write(Path(out), report)
     return report
 
@@ -220,8 +222,11 @@ def _report(ds: PredictionDataset, split: str, n: int, names: list[str], per: di
 
 
 def _markdown(rep: dict) -> str:
-    lines = [f"# Table I: {rep['split']} split ({rep['instances']} instances, preset {rep['preset']})", "",
-             "| model | " + " | ".join(_HEADERS) + " |", "|---|" + "---:|" * len(_HEADERS)]
+    lines = [f"# Table I: {rep['split']} split ({rep['instances']} instances, preset {rep['preset']})", ""]
+    if rep.get("batch_transform"):
+        lines += [f"Every batch went through `{rep['batch_transform']}` before the models saw it: these are not "
+                  "the dataset's own inputs.", ""]
+    lines += ["| model | " + " | ".join(_HEADERS) + " |", "|---|" + "---:|" * len(_HEADERS)]
     best = {m: min(v[m] for v in rep["table1"].values()) for m in TABLE1_METRICS}
     for name, v in rep["table1"].items():
         cells = [f"**{v[m]:.2f}**" if v[m] == best[m] and len(rep["table1"]) > 1 else f"{v[m]:.2f}"

@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import atexit
 import os
 from dataclasses import dataclass
 
@@ -25,9 +26,19 @@ class Dist:
         return self.rank == 0
 
 
+def _destroy_group() -> None:
+    import torch.distributed as dist
+
+    if dist.is_initialized():
+        dist.destroy_process_group()
+
+
 def init_distributed(dev: torch.device) -> Dist:
     """Join the process group torchrun describes (nothing to do for a single process): nccl for
-    CUDA devices, gloo for CPU."""
+    CUDA devices, gloo for CPU. A group created here is destroyed when the interpreter exits
+    (``atexit``), while Python is still whole: left to the interpreter's own teardown, gloo's worker
+    threads can abort the process (SIGABRT, "terminate called without an active exception") after
+    the training has finished. A group the caller made is left to the caller."""
     world = int(os.environ.get("WORLD_SIZE", "1"))
     if world <= 1:
         return Dist()
@@ -37,6 +48,7 @@ def init_distributed(dev: torch.device) -> Dist:
         torch.cuda.set_device(dev)
     if not dist.is_initialized():
         dist.init_process_group("nccl" if dev.type == "cuda" else "gloo")
+        atexit.register(_destroy_group)
     return Dist(dist.get_rank(), dist.get_world_size(), int(os.environ.get("LOCAL_RANK", "0")))
 
 

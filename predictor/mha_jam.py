@@ -90,7 +90,8 @@ from .losses import BEST_MODES, best_mode_losses, gaussian_params, offroad_dista
 
 __all__ = ["MHAJAMConfig", "MHAAConfig", "MHAMConfig", "MHASAMConfig", "MHAJAHConfig",
            "MHAJAMOffroadConfig", "MHAJAM", "GridAttention", "VARIANTS", "PAPER_OVERRIDES", "probe_bf16",
-           "social_tensor", "SparseCells", "resample_to_grid", "resampling_matrix", "SCENE_CHANNELS"]
+           "social_tensor", "SparseCells", "resample_to_grid", "resampling_matrix", "SCENE_CHANNELS",
+           "STATE_SCALE"]
 
 _CONTEXTS = ("joint", "agents", "map", "separate")
 _DECODERS = ("lstm", "mlp")
@@ -99,6 +100,11 @@ _MAP_LAYERS = ("all", "scene")
 #: direction, crosswalk, sidewalk, vehicle and pedestrian signals; then target, vehicles,
 #: pedestrians); a test checks this against ``envs.raster``, which predictor/ does not import
 SCENE_CHANNELS = 6
+
+#: :attr:`MHAJAMConfig.state_scale` that brings the states (x, y in m, v in m/s, a in m/s^2, yaw rate in
+#: rad/s) to order one on the ``nuscenes`` preset (its training split's standard deviations: x 12, y 15
+#: m for the neighbours, v 3, a 1, yaw rate 0.15)
+STATE_SCALE = (10.0, 10.0, 5.0, 1.0, 0.2)
 
 #: model-config overrides that give the paper's setup (use with a 0.1 m/px dataset raster:
 #: ``TrainConfig.raster = {"meters_per_pixel": 0.1}``)
@@ -202,6 +208,18 @@ class MHAJAMConfig(ConfigBase):
     the attention's entropy is still 6.25 nats against 6.66 for uniform). Sharper from the start
     did not help: 2.0 (entropy 6.45 at initialisation) gave minADE_1 / 5 / 10 3.77 / 2.07 / 1.50 in
     the short ``val`` runs of ``cls_weight``, against 3.72 / 1.99 / 1.31 with the default."""
+    state_scale: tuple[float, float, float, float, float] | None = None
+    """Divide each state (x, y, v, a, yaw_rate) by these five positive numbers before the trajectory
+    encoder's embedding (None: as they come, the paper's and every committed result's setting). The
+    states are in metres, m/s, m/s^2 and rad/s: on the ``nuscenes`` preset's training split the
+    neighbours' x and y have standard deviations of 12 and 15 m (up to 65 m), against 0.7 and 5 m
+    for the target, and the LSTM shared by both sees them through one embedding. At PyTorch's default
+    initialisation, 10% of the input parts of the gate pre-activations of the neighbours lie beyond
+    +-3 (the sigmoid's flat ends; 0.2% for the target; measured on 2,000 training instances, 6,165
+    neighbours, 3 seeds). ``(10, 10, 5, 1, 0.2)`` (:data:`STATE_SCALE`) brings every feature to order
+    one (none beyond +-3). The function the model can represent is the same either way (the scale
+    folds into the embedding's weights); what changes is where training starts and, under Adam, how
+    far each step moves each feature's weights."""
     extent_m: tuple[float, float, float] = (40.0, 10.0, 25.0)
     """(ahead, behind, side) of the raster in m, to read the distance map (must be the dataset's)."""
     map_layers: str = "all"
@@ -256,6 +274,13 @@ class MHAJAMConfig(ConfigBase):
         self._int_range("regression_warmup_steps", 0)
         if self.query_init_std is not None:
             self._positive("query_init_std")
+        sc = self.state_scale
+        if sc is not None:
+            if not (isinstance(sc, (tuple, list)) and len(sc) == 5 and all(
+                    isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) and x > 0
+                    for x in sc)):
+                _fail(cn, "state_scale", f"must be None or five positive numbers (x, y, v, a, yaw_rate), got {sc!r}")
+            object.__setattr__(self, "state_scale", tuple(float(x) for x in sc))
         e = self.extent_m
         if not (isinstance(e, (tuple, list)) and len(e) == 3 and all(
                 isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in e)
@@ -484,18 +509,23 @@ def resampling_matrix(shape: tuple[int, int], grid: tuple[int, int], dtype: torc
 
 
 class _Encoder(nn.Module):
-    """FC embedding + LSTM over [R, T, 5] with a step mask [R, T] (False: the step is skipped)."""
+    """FC embedding + LSTM over [R, T, 5] with a step mask [R, T] (False: the step is skipped);
+    ``scale``: the states are divided by these five numbers first (:attr:`MHAJAMConfig.state_scale`)."""
 
-    def __init__(self, embed: int, hidden: int):
+    def __init__(self, embed: int, hidden: int, scale: tuple[float, ...] | None = None):
         super().__init__()
         self.embed = nn.Linear(5, embed)
         self.lstm = nn.LSTM(embed, hidden, batch_first=True)
+        # not saved in the state dict: the config holds it (checkpoints without it keep loading)
+        self.register_buffer("inv_scale", None if scale is None else 1.0 / torch.tensor(scale), persistent=False)
 
     def forward(self, x: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
         """The state after each row's valid steps, [R, H] (0 for a row with none). Valid steps are
         moved to the front of their row (stable, so in order) and the fused ``nn.LSTM`` runs over
         the padded rows; its output at step ``n_valid - 1`` depends on those steps only: exactly the
         masked recurrence, whatever the pattern of gaps."""
+        if self.inv_scale is not None:
+            x = x * self.inv_scale.to(x.dtype)
         e = F.leaky_relu(self.embed(x), 0.1)
         if mask is None:
             return self.lstm(e)[1][0][0]
@@ -553,7 +583,7 @@ class MHAJAM(nn.Module):
         self.uses_map = c.context in ("joint", "map", "separate")
         self.needs_raster = self.uses_map  # predictor.interface: MHA-A reads no raster
         self.name = next((n for n, (cc, _) in VARIANTS.items() if type(c) is cc), "mha-jam")
-        self.encoder = _Encoder(c.embed_dim, c.encoder_hidden)
+        self.encoder = _Encoder(c.embed_dim, c.encoder_hidden, c.state_scale)
         Ch, L, d = c.encoder_hidden, c.modes, c.head_dim
         Cm = 0
         if self.uses_map:

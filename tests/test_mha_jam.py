@@ -11,6 +11,7 @@ from predictor.losses import best_mode_losses, bivariate_nll, gaussian_params, o
 from predictor.mha_jam import (
     MHAJAM,
     SCENE_CHANNELS,
+    STATE_SCALE,
     VARIANTS,
     GridAttention,
     MHAJAMConfig,
@@ -645,6 +646,34 @@ def test_query_init_std_sets_every_query_layer_and_sharpens_the_initial_attentio
     for bad in (0.0, -1.0, float("nan"), True):
         with pytest.raises(ValueError, match="query_init_std"):
             small(query_init_std=bad)
+
+
+def test_state_scale_divides_each_state_feature_before_the_embedding():
+    """A model with ``state_scale`` s equals, to float rounding, the unscaled model whose embedding
+    weights are divided by s feature by feature (the scale folds into the embedding), for the target
+    and the neighbours alike; and the scale is not part of the state dict (the config holds it)."""
+    b = batch()
+    b["neighbours"] = b["neighbours"] * torch.tensor([10.0, 15.0, 3.0, 1.0, 0.1])  # the preset's magnitudes
+    scaled = small(state_scale=STATE_SCALE).eval()
+    plain = small().eval()
+    assert set(scaled.state_dict()) == set(plain.state_dict())
+    plain.load_state_dict(scaled.state_dict())
+    with torch.no_grad():
+        plain.encoder.embed.weight.div_(torch.tensor(STATE_SCALE))
+        a, p = scaled(b), plain(b)
+        unfolded = small().eval()
+        unfolded.load_state_dict(scaled.state_dict())
+        u = unfolded(b)
+    torch.testing.assert_close(a["gauss"], p["gauss"], rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(a["logits"], p["logits"], rtol=1e-5, atol=1e-5)
+    assert not torch.allclose(a["gauss"], u["gauss"], atol=1e-3)  # the same weights unscaled differ
+    assert MHAJAMConfig.from_dict(scaled.config.to_dict()).state_scale == STATE_SCALE
+    for name in ("mha-m", "mha-a", "mha-sam"):  # every variant's encoder takes it
+        assert small(name, state_scale=[1, 2, 3, 4, 5]).encoder.inv_scale.tolist() == pytest.approx(
+            [1, 1 / 2, 1 / 3, 1 / 4, 1 / 5])
+    for bad in ([1.0, 2.0], [1, 1, 1, 1, 0], [1, 1, 1, 1, float("inf")], [1, 1, 1, 1, True], "10"):
+        with pytest.raises(ValueError, match="state_scale"):
+            small(state_scale=bad)
 
 
 def test_mlp_decoder_gives_every_mode_and_step_its_own_gaussian_and_trains():

@@ -681,3 +681,28 @@ def test_agent_reliance_probe_changes_only_the_models_that_read_agents(data, tmp
         assert json.loads((tmp_path / "out" / sub / "table1.json").read_text()).keys() == t.keys()
     assert "went through `drop_agents`" in (tmp_path / "out" / "without_agents" / "table1.md").read_text()
     assert "went through" not in (tmp_path / "out" / "as_given" / "table1.md").read_text()
+    # the social tensor only: MHA-M on the scene map still scores the same, MHA-JAM does not
+    rep = ar.reliance(data, [str(runs / "mha-m"), str(runs / "mha-jam")], tmp_path / "tracks", workers=0,
+                      progress=False, remove="tracks")
+    assert rep["removed"] == "tracks" and all(v["change"] == 0 for v in rep["table"]["mha-m"].values())
+    assert any(abs(v["change"]) > 1e-6 for v in rep["table"]["mha-jam"].values())
+    md = (tmp_path / "tracks" / "without_agents" / "table1.md").read_text()
+    assert "`drop_agents(tracks=True, raster=False)`" in md
+    with pytest.raises(ValueError, match="--remove must be one of"):
+        ar.reliance(data, ["cv"], tmp_path / "bad", remove="boxes", progress=False)
+
+
+def test_drop_agents_can_empty_one_route_only(data):
+    from envs.raster import CHANNELS
+    from training.dataset import PredictionDataset, drop_agents
+
+    batch = PredictionDataset(data, "test").__getitems__(list(range(16)))
+    agents = [CHANNELS.index("vehicles"), CHANNELS.index("pedestrians")]
+    tracks_only = drop_agents(batch, raster=False)
+    assert not bool(tracks_only["neighbour_mask"].any()) and torch.equal(tracks_only["raster"], batch["raster"])
+    raster_only = drop_agents(batch, tracks=False)
+    assert not bool(raster_only["raster"][:, agents].any())
+    for k in ("neighbours", "neighbour_mask", "neighbour_class", "neighbour_cell"):
+        assert torch.equal(raster_only[k], batch[k]), k
+    with pytest.raises(ValueError, match="nothing would be removed"):
+        drop_agents(batch, tracks=False, raster=False)

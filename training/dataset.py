@@ -283,22 +283,26 @@ def _batch_buffer(fields: dict[str, tuple[tuple[int, ...], torch.dtype]], shared
             for k, (shape, dtype) in fields.items()}
 
 
-def drop_agents(batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-    """A copy of ``batch`` with every surrounding agent removed from the models' inputs: no
-    neighbour is valid (``neighbour_class`` -1, ``neighbour_mask`` and ``neighbour_cell`` cleared,
-    their tracks zeroed) and the raster's ``vehicles`` and ``pedestrians`` layers are empty. The
-    target (its history, its box in the ``target`` layer), the static scene, the signals and the
-    ground truth are untouched, and so is ``batch``. A probe of how much a model relies on the
-    agents: one that ignores them predicts the same from either batch."""
+def drop_agents(batch: dict[str, torch.Tensor], *, tracks: bool = True, raster: bool = True) -> dict[str, torch.Tensor]:
+    """A copy of ``batch`` with every surrounding agent removed from the models' inputs: with
+    ``tracks``, no neighbour is valid (``neighbour_class`` -1, ``neighbour_mask`` and
+    ``neighbour_cell`` cleared, their tracks zeroed: MHA-JAM's social tensor is empty); with
+    ``raster``, the raster's ``vehicles`` and ``pedestrians`` layers are empty. The target (its
+    history, its box in the ``target`` layer), the static scene, the signals and the ground truth
+    are untouched, and so is ``batch``. A probe of how much a model relies on the agents: one that
+    ignores them predicts the same from either batch; the two flags tell the two routes apart."""
+    if not (tracks or raster):
+        raise ValueError("drop_agents: tracks and raster are both False: nothing would be removed")
     missing = [k for k in ("neighbours", "neighbour_mask", "neighbour_class", "neighbour_cell") if k not in batch]
-    if missing:
+    if tracks and missing:
         raise KeyError(f"drop_agents: the batch has no {', '.join(missing)} (not a PredictionDataset batch)")
     out = dict(batch)
-    out["neighbours"] = torch.zeros_like(batch["neighbours"])
-    out["neighbour_mask"] = torch.zeros_like(batch["neighbour_mask"])
-    out["neighbour_class"] = torch.full_like(batch["neighbour_class"], -1)
-    out["neighbour_cell"] = torch.full_like(batch["neighbour_cell"], -1)
-    if "raster" in batch:
+    if tracks:
+        out["neighbours"] = torch.zeros_like(batch["neighbours"])
+        out["neighbour_mask"] = torch.zeros_like(batch["neighbour_mask"])
+        out["neighbour_class"] = torch.full_like(batch["neighbour_class"], -1)
+        out["neighbour_cell"] = torch.full_like(batch["neighbour_cell"], -1)
+    if raster and "raster" in batch:
         r = batch["raster"].clone()
         r[:, [CHANNELS.index("vehicles"), CHANNELS.index("pedestrians")]] = 0
         out["raster"] = r

@@ -692,6 +692,93 @@ def test_agent_reliance_probe_changes_only_the_models_that_read_agents(data, tmp
         ar.reliance(data, ["cv"], tmp_path / "bad", remove="boxes", progress=False)
 
 
+def _agent_probe():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("agent_probe", ROOT / "scripts" / "agent_probe.py")
+    ap = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(ap)
+    return ap
+
+
+def test_agent_probe_features_keep_the_agents_out_of_the_scene(data):
+    """Only the agent part reads the agents: drop_agents leaves the history and the scene parts
+    unchanged and empties the agent part; the neighbours come nearest first."""
+    from training.dataset import PredictionDataset, drop_agents
+
+    ap = _agent_probe()
+    batch = PredictionDataset(data, "train", verify=False).__getitems__(list(range(64)))
+    f, g = ap.batch_features(batch, 4), ap.batch_features(drop_agents(batch), 4)
+    assert f["history"].shape == (64, 5 * 5 + ap.CLASSES) and f["scene"].shape == (64, 6 * ap.POOL ** 2)
+    assert np.array_equal(f["history"], g["history"]) and np.array_equal(f["scene"], g["scene"])
+    assert f["agents"].any() and not g["agents"].any()
+    xy = f["agents"][:, : 4 * 25].reshape(64, 4, 5, 5)[:, :, -1, :2] * ap.STATE_SCALE[:2]
+    counted = ((batch["neighbour_class"] >= 0) & batch["neighbour_mask"][..., -1]).sum(1).numpy()
+    for b in np.flatnonzero(counted >= 2):
+        d = np.hypot(*xy[b, : min(4, counted[b])].T)
+        assert np.all(np.diff(d) >= -1e-5), d
+    assert not f["agents"][counted == 0].any()
+
+
+def test_agent_probe_trains_scores_and_reports(data, tmp_path):
+    ap = _agent_probe()
+    rep = ap.probe(data, tmp_path / "out", modes=(1, 2), seeds=2, epochs=2, hidden=16, neighbours=4, progress=False)
+    assert len(rep["runs"]) == 2 * 3 * 2
+    gain = rep["summary"]["M2"]["val"]["agents_gain"]["minADE"]
+    assert np.isfinite(gain["mean"]) and len(gain["per_seed"]) == 2
+    for run in rep["runs"].values():
+        assert all(np.isfinite(run[s]["minADE"]) and 0 <= run[s]["missrate_2"] <= 1 for s in ("val", "test"))
+        # the kept epoch is the best on val, and val is scored from that epoch's weights
+        assert run["val"]["minADE"] == pytest.approx(min(run["val_minADE_per_epoch"]))
+        assert run["best_epoch"] == 1 + int(np.argmin(run["val_minADE_per_epoch"]))
+    saved = json.loads((tmp_path / "out" / "agent_probe.json").read_text())
+    assert saved["summary"] == json.loads(json.dumps(rep["summary"]))
+    md = (tmp_path / "out" / "agent_probe.md").read_text()
+    assert "| history+scene+agents |" in md and "## M = 2" in md
+    with pytest.raises(ValueError, match="--seeds must be an integer >= 1"):
+        ap.probe(data, tmp_path / "bad", seeds=0, progress=False)
+    with pytest.raises(ValueError, match="--modes must be positive"):
+        ap.probe(data, tmp_path / "bad", modes=(0,), progress=False)
+    assert not (tmp_path / "bad").exists()
+
+
+def test_attention_stats_measure_selectivity_and_agent_mass(data, tmp_path):
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("attention_stats", ROOT / "scripts" / "attention_stats.py")
+    st = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(st)
+    occ = torch.zeros(2, 8, dtype=torch.bool)
+    occ[0, 3] = occ[0, 5] = True  # the second instance has no agent
+    probs = torch.tensor([[0.25, 0.75], [0.5, 0.5]])
+    uniform = torch.full((2, 2, 8), 1 / 8)
+    s = st.map_stats(uniform, probs, occ)
+    assert np.allclose(s["effective_cells"], 8) and np.allclose(s["max_weight"], 1 / 8)
+    assert np.allclose(s["agent_mass"], [2 / 8]) and np.allclose(s["agent_share"], [2 / 8])
+    peaked = torch.zeros(2, 2, 8)
+    peaked[:, 0, 3] = 1.0  # mode 0 on an agent's cell, mode 1 elsewhere
+    peaked[:, 1, 0] = 1.0
+    s = st.map_stats(peaked, probs, occ)
+    assert np.allclose(s["effective_cells"], 1) and np.allclose(s["max_weight"], 1)
+    assert np.allclose(s["agent_mass"], [0.25])
+    cfg = {"model": {"hidden": 16, "modes": 4, "backbone": {"widths": [8, 8, 16]}}}
+    runs = tmp_path / "runs"
+    for name in ("mha-jam", "mha-sam", "mtp"):
+        train(data, name, _cfg(epochs=1, **(cfg if name != "mtp" else {})), runs / name, progress=False)
+    rep = st.stats(data, [str(runs / "mha-jam"), str(runs / "mha-sam")], tmp_path / "out", max_instances=40,
+                   batch_size=16, progress=False)
+    jam_, sam = rep["runs"][str(runs / "mha-jam")], rep["runs"][str(runs / "mha-sam")]
+    assert "attention_agents" not in jam_ and "attention_agents" in sam
+    assert rep["instances"] == 32  # the fixture's whole test split, under the cap of 40
+    assert jam_["attention"]["maps"] == 32 * 4
+    assert 1 <= jam_["attention"]["effective_cells"]["median"] <= 28 * 28
+    assert 0 <= jam_["attention"]["agent_mass_mean"] <= 1
+    assert "| `mha-sam` | mha-sam | attention_agents |" in (tmp_path / "out" / "attention_stats.md").read_text()
+    with pytest.raises(ValueError, match="is not an MHA-JAM run"):
+        st.stats(data, [str(runs / "mtp")], tmp_path / "bad", progress=False)
+    assert not (tmp_path / "bad").exists()
+
+
 def test_drop_agents_can_empty_one_route_only(data):
     from envs.raster import CHANNELS
     from training.dataset import PredictionDataset, drop_agents

@@ -1,0 +1,284 @@
+"""Can the surrounding agents' history predict the target's future beyond what its own history and
+the map give? A model-free check of what ``results/nuscenes/agents/`` found the trained predictors
+ignore. Small MLPs, the same for every input, are trained on ``train`` and scored on ``val`` and
+``test``, on three inputs:
+
+* ``history``: the target's 5 states (x, y, v, a, yaw rate, in its frame) and its class;
+* ``history+scene``: also the raster's six agent-free layers (road, lane directions, crosswalks,
+  sidewalks, both signals) pooled to 10x10 cells (of 10x10 pixels on the presets' 100x100 raster;
+  the vehicle signal by max, so a stop line's state survives; the rest by mean);
+* ``history+scene+agents``: also the ``--neighbours`` nearest counted neighbours (as MHA-JAM counts
+  them: a class and valid at t_pred), nearest first: their 5 states, step masks and classes.
+
+Each MLP predicts ``M`` trajectories of the 12 future positions and is trained winner-takes-all on
+the best mode's mean displacement (M = 1: the conditional mean); the epoch with the best ``val``
+minADE is kept and scored (test is scored once, at that epoch). A gain of the third input over the
+second is information about the future that the agents carry and a plain MLP can read. The raster's
+agent layers are left out of every input (:func:`batch_features` is unchanged by
+:func:`training.dataset.drop_agents` except for its agent part, which that empties).
+
+    python scripts/agent_probe.py --data DIR --out OUT [--modes 1,5] [--seeds 3] [--epochs 30] \
+        [--hidden 512] [--neighbours 12] [--threads 1] [--device cpu] [--max-instances N]
+
+Writes ``agent_probe.json`` and ``agent_probe.md`` into OUT (the means and sds over seeds, the
+agents' gain, and minADE per maneuver on ``val``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from envs.raster import CH_TARGET, CH_VSIG  # noqa: E402
+from training.datagen import MANEUVERS, _atomic_write_bytes  # noqa: E402
+from training.dataset import PredictionDataset  # noqa: E402
+
+#: the inputs compared, each a set of feature parts
+VARIANTS = {"history": ("history",), "history+scene": ("history", "scene"),
+            "history+scene+agents": ("history", "scene", "agents")}
+#: states are divided by these before the MLP's standardisation (x, y, v, a, yaw rate), as STATE_SCALE
+STATE_SCALE = np.array([10.0, 10.0, 5.0, 1.0, 0.2], np.float32)
+POOL = 10  # the scene layers are pooled to POOL x POOL cells (10x10 pixels each on the 100x100 raster)
+CLASSES = 3  # agent classes one-hot encoded (0, 1, 2; larger codes share the last)
+SPLITS = ("train", "val", "test")
+
+
+def batch_features(batch: dict[str, torch.Tensor], neighbours: int = 12) -> dict[str, np.ndarray]:
+    """The three feature parts of a dataset batch, float32 [B, n]: ``history``, ``scene`` (the
+    pooled agent-free raster layers) and ``agents`` (the nearest ``neighbours`` counted
+    neighbours; all zero where there are fewer)."""
+    hist = batch["history"].numpy()
+    B = hist.shape[0]
+    onehot = np.eye(CLASSES, dtype=np.float32)
+    parts = {"history": np.concatenate([(hist / STATE_SCALE).reshape(B, -1),
+                                        onehot[batch["agent_class"].numpy().clip(0, CLASSES - 1)]], 1)}
+    if "raster" in batch:
+        r = batch["raster"][:, :CH_TARGET].float().div_(255.0)  # the scene layers come first
+        p = torch.nn.functional.adaptive_avg_pool2d(r, POOL)
+        p[:, CH_VSIG] = torch.nn.functional.adaptive_max_pool2d(r[:, CH_VSIG], POOL)
+        parts["scene"] = p.reshape(B, -1).numpy()
+    nb, mask, cls = batch["neighbours"].numpy(), batch["neighbour_mask"].numpy(), batch["neighbour_class"].numpy()
+    counted = (cls >= 0) & mask[..., -1]
+    dist = np.where(counted, np.hypot(nb[:, :, -1, 0], nb[:, :, -1, 1]), np.inf)
+    order = np.argsort(dist, 1, kind="stable")[:, :neighbours]
+    keep = np.take_along_axis(counted, order, 1)  # [B, K]
+    k_nb = np.take_along_axis(nb, order[:, :, None, None], 1)
+    k_mask = np.take_along_axis(mask, order[:, :, None], 1) & keep[..., None]
+    k_nb = np.where(k_mask[..., None], k_nb / STATE_SCALE, 0.0)
+    k_cls = np.where(keep[..., None], onehot[np.take_along_axis(cls, order, 1).clip(0, CLASSES - 1)], 0.0)
+    if order.shape[1] < neighbours:  # fewer slots than asked: zero-padded
+        pad = neighbours - order.shape[1]
+        k_nb = np.pad(k_nb, ((0, 0), (0, pad), (0, 0), (0, 0)))
+        k_mask = np.pad(k_mask, ((0, 0), (0, pad), (0, 0)))
+        k_cls = np.pad(k_cls, ((0, 0), (0, pad), (0, 0)))
+    parts["agents"] = np.concatenate([k_nb.reshape(B, -1), k_mask.reshape(B, -1), k_cls.reshape(B, -1)],
+                                     1).astype(np.float32)
+    return parts
+
+
+def split_features(ds: PredictionDataset, neighbours: int, n: int, chunk: int = 512) -> dict[str, np.ndarray]:
+    """:func:`batch_features` of the first ``n`` instances of ``ds``, with the futures and maneuvers."""
+    out: dict[str, list[np.ndarray]] = {}
+    for s in range(0, n, chunk):
+        for k, v in batch_features(ds.__getitems__(list(range(s, min(n, s + chunk)))), neighbours).items():
+            out.setdefault(k, []).append(v)
+    feats = {k: np.concatenate(v) for k, v in out.items()}
+    feats["future"] = ds.inst["future"][:n].astype(np.float32)
+    feats["maneuver"] = ds.inst["maneuver"][:n].astype(np.int64)
+    return feats
+
+
+def _score(net: torch.nn.Module, x: torch.Tensor, y: torch.Tensor, maneuver: np.ndarray, modes: int) -> dict:
+    """minADE, minFDE and MissRate_2 over the ``modes`` trajectories, and minADE per maneuver."""
+    with torch.no_grad():
+        d = (net(x).view(-1, modes, *y.shape[1:]) - y[:, None]).norm(dim=-1)  # [n, M, F]
+    ade = d.mean(-1).min(1).values.cpu().numpy()
+    return {"minADE": float(ade.mean()), "minFDE": float(d[..., -1].min(1).values.mean()),
+            "missrate_2": float((d.max(-1).values.min(1).values > 2.0).float().mean()),
+            "minADE_by_maneuver": {m: float(ade[maneuver == j].mean()) for j, m in enumerate(MANEUVERS)
+                                   if (maneuver == j).any()}}
+
+
+def fit_and_score(feats: dict[str, dict[str, np.ndarray]], parts: tuple[str, ...], modes: int, seed: int, *,
+                  epochs: int, hidden: int, batch_size: int = 256, lr: float = 1e-3,
+                  device: str = "cpu") -> dict[str, dict]:
+    """Train one MLP on ``feats['train']`` (the ``parts`` concatenated), keep the epoch with the
+    best ``val`` minADE, and score that epoch on val and test (:func:`_score`)."""
+    torch.manual_seed(seed)
+    # fed as they are, not standardised per column: every input is of order one by construction
+    # (states divided by STATE_SCALE, raster values in [0, 1], masks and classes 0 or 1), and a
+    # column standardisation blows the rare values of the far neighbour slots (present in a few
+    # instances in 10,000) up by 1 / sqrt(their frequency): the first version of this probe did,
+    # and its agent input then made the MLPs worse than without it
+    X = {s: torch.from_numpy(np.concatenate([feats[s][p] for p in parts], 1)).to(device) for s in SPLITS}
+    Y = {s: torch.from_numpy(feats[s]["future"]).to(device) for s in SPLITS}
+    F = Y["train"].shape[1]
+    net = torch.nn.Sequential(torch.nn.Linear(X["train"].shape[1], hidden), torch.nn.ReLU(),
+                              torch.nn.Linear(hidden, hidden), torch.nn.ReLU(),
+                              torch.nn.Linear(hidden, hidden), torch.nn.ReLU(),
+                              torch.nn.Linear(hidden, modes * F * 2)).to(device)
+    opt = torch.optim.AdamW(net.parameters(), lr, weight_decay=1e-4)
+    n = X["train"].shape[0]
+    bs = min(batch_size, n)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, lr, total_steps=epochs * (n // bs))
+    g = torch.Generator().manual_seed(seed)
+    best, best_state, curve = None, None, []
+    for epoch in range(1, epochs + 1):
+        net.train()
+        perm = torch.randperm(n, generator=g).to(device)
+        for s in range(0, n - bs + 1, bs):
+            i = perm[s:s + bs]
+            pred = net(X["train"][i]).view(bs, modes, F, 2)
+            loss = (pred - Y["train"][i][:, None]).norm(dim=-1).mean(-1).min(1).values.mean()
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            sched.step()
+        net.eval()
+        v = _score(net, X["val"], Y["val"], feats["val"]["maneuver"], modes)["minADE"]
+        curve.append(v)
+        if best is None or v < best:
+            best, best_epoch = v, epoch
+            best_state = {k: t.detach().clone() for k, t in net.state_dict().items()}
+    net.load_state_dict(best_state)
+    scores = {s: _score(net, X[s], Y[s], feats[s]["maneuver"], modes) for s in ("val", "test")}
+    scores["best_epoch"] = best_epoch
+    scores["val_minADE_per_epoch"] = curve
+    return scores
+
+
+def probe(data: str | Path, out: str | Path, *, modes: tuple[int, ...] = (1, 5), seeds: int = 3, epochs: int = 30,
+          hidden: int = 512, neighbours: int = 12, max_instances: int = 0, device: str = "cpu",
+          progress: bool = True) -> dict:
+    """Run every variant for every M and seed; write ``agent_probe.json`` / ``.md`` into ``out``."""
+    for name, v, lo in (("--seeds", seeds, 1), ("--epochs", epochs, 1), ("--hidden", hidden, 1),
+                        ("--neighbours", neighbours, 1), ("--max-instances", max_instances, 0)):
+        if not isinstance(v, int) or v < lo:
+            raise ValueError(f"agent_probe: {name} must be an integer >= {lo}, got {v!r}")
+    if not modes or any(not isinstance(m, int) or m < 1 for m in modes):
+        raise ValueError(f"agent_probe: --modes must be positive integers, got {modes!r}")
+    out = Path(out)
+    t0 = time.perf_counter()
+    feats, sizes = {}, {}
+    for s in SPLITS:
+        ds = PredictionDataset(data, s, verify=False)
+        n = len(ds) if max_instances == 0 else min(len(ds), max_instances)
+        if n == 0:
+            raise ValueError(f"agent_probe: split {s!r} of {data} has no instances")
+        feats[s], sizes[s] = split_features(ds, neighbours, n), n
+    runs = [(name, M, seed) for M in modes for name in VARIANTS for seed in range(seeds)]
+    bar = None
+    if progress:
+        from tqdm import tqdm
+        bar = tqdm(total=len(runs), desc="agent probe", unit="MLP")
+    per_run = {}
+    for name, M, seed in runs:
+        per_run[f"{name}|M{M}|seed{seed}"] = fit_and_score(feats, VARIANTS[name], M, seed, epochs=epochs,
+                                                            hidden=hidden, device=device)
+        if bar:
+            bar.update()
+    if bar:
+        bar.close()
+    rep = {"dataset": str(data), "instances": sizes, "modes": list(modes), "seeds": seeds, "epochs": epochs,
+           "hidden": hidden, "neighbours": neighbours,
+           "feature_widths": {p: int(feats["train"][p].shape[1]) for p in ("history", "scene", "agents")},
+           "seconds": time.perf_counter() - t0, "summary": summarise(per_run, modes, seeds), "runs": per_run}
+    out.mkdir(parents=True, exist_ok=True)
+    _atomic_write_bytes(out / "agent_probe.json", (json.dumps(rep, indent=1) + "\n").encode())
+    _atomic_write_bytes(out / "agent_probe.md", markdown(rep).encode())
+    return rep
+
+
+def summarise(per_run: dict, modes: tuple[int, ...], seeds: int) -> dict:
+    """Mean and sd over seeds per (variant, M, split, metric), and the agents' gain per seed pair."""
+    summ: dict = {}
+    for M in modes:
+        for s in ("val", "test"):
+            for name in VARIANTS:
+                rows = [per_run[f"{name}|M{M}|seed{k}"][s] for k in range(seeds)]
+                d = summ.setdefault(f"M{M}", {}).setdefault(s, {}).setdefault(name, {})
+                for metric in ("minADE", "minFDE", "missrate_2"):
+                    v = np.array([r[metric] for r in rows])
+                    d[metric] = {"mean": float(v.mean()), "sd": float(v.std(ddof=1)) if seeds > 1 else 0.0}
+                d["minADE_by_maneuver"] = {m: float(np.mean([r["minADE_by_maneuver"][m] for r in rows]))
+                                           for m in rows[0]["minADE_by_maneuver"]}
+            gain = {}
+            for metric in ("minADE", "minFDE", "missrate_2"):
+                v = np.array([per_run[f"history+scene|M{M}|seed{k}"][s][metric]
+                              - per_run[f"history+scene+agents|M{M}|seed{k}"][s][metric] for k in range(seeds)])
+                gain[metric] = {"mean": float(v.mean()), "per_seed": v.tolist()}
+            summ[f"M{M}"][s]["agents_gain"] = gain
+        summ[f"M{M}"]["best_epoch"] = {name: [per_run[f"{name}|M{M}|seed{k}"]["best_epoch"] for k in range(seeds)]
+                                       for name in VARIANTS}
+    return summ
+
+
+def markdown(rep: dict) -> str:
+    n = rep["instances"]
+    lines = [f"# Agent probe: what an MLP reads from the agents ({n['train']} train, {n['val']} val, "
+             f"{n['test']} test instances)", "",
+             f"MLPs (3 hidden layers of {rep['hidden']}), {rep['epochs']} epochs, {rep['seeds']} seeds, "
+             f"winner-takes-all over M modes; the {rep['neighbours']} nearest counted neighbours. Feature widths: "
+             + ", ".join(f"{k} {v}" for k, v in rep["feature_widths"].items())
+             + ". Mean (sd) over seeds; lower is better.", ""]
+    for M in rep["modes"]:
+        S = rep["summary"][f"M{M}"]
+        lines += [f"## M = {M}", "", "| input | val minADE | val minFDE | val MissRate_2 | test minADE | test minFDE | "
+                  "test MissRate_2 | best epoch per seed |", "|---|---:|---:|---:|---:|---:|---:|---|"]
+        for name in VARIANTS:
+            cells = [f"{S[s][name][m]['mean']:.3f} ({S[s][name][m]['sd']:.3f})" for s in ("val", "test")
+                     for m in ("minADE", "minFDE", "missrate_2")]
+            lines.append(f"| {name} | " + " | ".join(cells) + f" | {', '.join(map(str, S['best_epoch'][name]))} |")
+        gain = [f"{S[s]['agents_gain'][m]['mean']:+.3f}" for s in ("val", "test")
+                for m in ("minADE", "minFDE", "missrate_2")]
+        lines += ["| **agents' gain** (scene minus scene+agents) | " + " | ".join(gain) + " | |", ""]
+        mans = list(S["val"]["history"]["minADE_by_maneuver"])
+        lines += [f"`val` minADE per maneuver (M = {M}):", "", "| input | " + " | ".join(mans) + " |",
+                  "|---|" + "---:|" * len(mans)]
+        for name in VARIANTS:
+            lines.append(f"| {name} | " + " | ".join(f"{S['val'][name]['minADE_by_maneuver'][m]:.3f}" for m in mans)
+                         + " |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--data", required=True, type=Path)
+    ap.add_argument("--out", required=True, type=Path)
+    ap.add_argument("--modes", default="1,5", help="comma-separated numbers of predicted trajectories")
+    ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--epochs", type=int, default=30)
+    ap.add_argument("--hidden", type=int, default=512)
+    ap.add_argument("--neighbours", type=int, default=12)
+    ap.add_argument("--max-instances", type=int, default=0, help="per split; 0: all")
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--quiet", action="store_true", help="no progress bar")
+    args = ap.parse_args()
+    try:
+        modes = tuple(int(m) for m in args.modes.split(","))
+    except ValueError:
+        raise SystemExit(f"agent_probe: --modes must be comma-separated integers, got {args.modes!r}") from None
+    if args.threads < 1:
+        raise SystemExit(f"agent_probe: --threads must be >= 1, got {args.threads}")
+    torch.set_num_threads(args.threads)
+    try:
+        rep = probe(args.data, args.out, modes=modes, seeds=args.seeds, epochs=args.epochs, hidden=args.hidden,
+                    neighbours=args.neighbours, max_instances=args.max_instances, device=args.device,
+                    progress=not args.quiet)
+    except (ValueError, OSError) as e:
+        raise SystemExit(f"agent_probe: {e}") from e
+    print(markdown(rep), end="")
+
+
+if __name__ == "__main__":
+    main()

@@ -484,6 +484,15 @@ def test_torchrun_two_processes_gloo(data, tmp_path):
     hist = ck["state"]["history"]
     assert len(hist) == 1 and hist[0]["val_instances"] == 32  # both halves of val counted once
     assert ck["state"]["step"] == 3  # 96 instances shared by 2 processes, 16 per batch
+    # the ranks leave through finish_distributed's os._exit: rank 0's summary was flushed first
+    printed = [json.loads(line) for line in r.stdout.splitlines() if line.startswith("{")]
+    assert len(printed) == 1 and printed[0]["epochs"] == 1
+
+
+def test_finish_distributed_is_a_no_op_without_a_group():
+    from training.distributed import finish_distributed
+
+    assert finish_distributed() is None  # in-process callers (and this test run) carry on
 
 
 def test_load_predictor_by_name_or_run_folder(data, tmp_path):

@@ -160,6 +160,9 @@ def _train(args: argparse.Namespace) -> int:
                     progress=not args.quiet)
     if int(os.environ.get("RANK", "0")) == 0:  # under torchrun, one summary
         print(json.dumps(summary))
+    from .distributed import finish_distributed
+
+    finish_distributed()  # under torchrun: every rank leaves here, together (returns otherwise)
     return 0
 
 

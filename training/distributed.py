@@ -5,11 +5,15 @@ from __future__ import annotations
 
 import atexit
 import os
+import sys
 from dataclasses import dataclass
 
 import torch
 
-__all__ = ["Dist", "init_distributed", "resolve_device"]
+__all__ = ["Dist", "finish_distributed", "init_distributed", "resolve_device"]
+
+#: whether this process's group was created by :func:`init_distributed` (then it is ours to end)
+_OWN_GROUP = False
 
 
 @dataclass
@@ -47,9 +51,31 @@ def init_distributed(dev: torch.device) -> Dist:
     if dev.type == "cuda":
         torch.cuda.set_device(dev)
     if not dist.is_initialized():
+        global _OWN_GROUP
         dist.init_process_group("nccl" if dev.type == "cuda" else "gloo")
+        _OWN_GROUP = True
         atexit.register(_destroy_group)
     return Dist(dist.get_rank(), dist.get_world_size(), int(os.environ.get("LOCAL_RANK", "0")))
+
+
+def finish_distributed() -> None:
+    """End a torchrun worker whose work is done and written (``jam train``'s last step; nothing to
+    do without a group of :func:`init_distributed`'s): wait for every rank at a barrier, so no
+    process leaves while another still uses the group, flush Python's streams and leave with
+    ``os._exit(0)``, skipping the group's destruction and the interpreter's teardown. Why: gloo's
+    threads can abort a finished rank there (SIGABRT, "terminate called without an active
+    exception"; pytorch/pytorch#190489 and #179291), which failed ``test_torchrun_two_processes_gloo``
+    in two loaded fresh-clone runs after its run folder was complete, the second one with the
+    group already destroyed at exit (``atexit``). Past the barrier nothing is in flight and every
+    file is closed, so the operating system's cleanup loses nothing."""
+    import torch.distributed as dist
+
+    if not (_OWN_GROUP and dist.is_initialized()):
+        return
+    dist.barrier()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(0)
 
 
 def resolve_device(device: str, local_rank: int = 0) -> torch.device:

@@ -36,28 +36,49 @@ def _run(z, w_ih, w_hh, b, steps: int, keep: bool):
     scale = _gate_scale(H, z.dtype, z.device)
     xp = torch.addmm(b * scale, z, (w_ih * scale[:, None]).t())  # [R, 4H], the input side, once
     whh_t = (w_hh * scale[:, None]).t()
-    # without ``keep`` the states are written batch-major, [R, steps, H] (returned as its [steps, R, H]
-    # transpose like the other case), so the caller's [R, steps, H] needs no copy
-    hs = z.new_empty(steps, R, H) if keep else z.new_empty(R, steps, H).transpose(0, 1)
-    acts = z.new_empty(steps, R, 4 * H) if keep else None  # i, f, g, o after their nonlinearity
-    cs = z.new_empty(steps, R, H) if keep else None  # c_t
-    tcs = z.new_empty(steps, R, H) if keep else None  # tanh(c_t)
+    if not keep:
+        return _run_lean(xp, whh_t, R, H, steps), None, None, None
+    hs = z.new_empty(steps, R, H)
+    acts = z.new_empty(steps, R, 4 * H)  # i, f, g, o after their nonlinearity
+    cs = z.new_empty(steps, R, H)  # c_t
+    tcs = z.new_empty(steps, R, H)  # tanh(c_t)
     c = None
     for t in range(steps):
         pre = xp if t == 0 else torch.addmm(xp, hs[t - 1], whh_t)
-        a = torch.sigmoid(pre, out=acts[t]) if keep else torch.sigmoid(pre)
+        a = torch.sigmoid(pre, out=acts[t])
         g = a[:, 2 * H:3 * H]
         g.mul_(2.0).sub_(1.0)  # tanh of the cell gate
         i, f, o = a[:, :H], a[:, H:2 * H], a[:, 3 * H:]
         c_new = i * g if c is None else torch.addcmul(i * g, f, c)
-        if keep:
-            cs[t] = c_new
-            tc = torch.sigmoid(c_new.mul(2.0), out=tcs[t]).mul_(2.0).sub_(1.0)
-        else:
-            tc = torch.sigmoid(c_new * 2.0).mul_(2.0).sub_(1.0)
+        cs[t] = c_new
+        tc = torch.sigmoid(c_new.mul(2.0), out=tcs[t]).mul_(2.0).sub_(1.0)
         torch.mul(o, tc, out=hs[t])
         c = c_new
     return hs, acts, cs, tcs
+
+
+def _run_lean(xp, whh_t, R: int, H: int, steps: int) -> torch.Tensor:
+    """:func:`_run` without ``keep`` (inference, and the forward of the row-sparse training): the
+    same recurrence in 6 element-wise ops a step instead of 10, with ``e = 2 c`` and ``m = -h``
+    carried instead of c and h. With s = sigma(2 x_g), so that g = 2 s - 1:
+    ``q = i - 2 i s = -i g``; ``e' = 2 (f c + i g) = f e - 2 q``; ``sigma(e') = sigma(2 c')``, so
+    ``tanh(c') = 2 sigma(e') - 1`` and ``m' = -o tanh(c') = o - 2 o sigma(e')``; the next step's
+    ``h W_hh^T`` is ``-(m W_hh^T)`` (addmm's alpha). The states are negated back once at the end.
+    The same function to float rounding (tests/test_const_lstm.py compares it with nn.LSTM in
+    float64; 2.4e-7 from the 10-op loop in float32). Side by side on 2 threads, 12 steps without
+    gradients: 0.95x the 10-op loop's time at 256 rows (16 targets' modes), 0.97x at 512."""
+    # written batch-major, [R, steps, H], and returned as its [steps, R, H] transpose like _run's
+    # kept states: the caller's [R, steps, H] then needs no copy
+    hs = xp.new_empty(R, steps, H).transpose(0, 1)
+    e = None
+    for t in range(steps):
+        pre = xp if t == 0 else torch.addmm(xp, hs[t - 1], whh_t, alpha=-1.0)
+        a = torch.sigmoid(pre)
+        i, f, s, o = a[:, :H], a[:, H:2 * H], a[:, 2 * H:3 * H], a[:, 3 * H:]
+        q = torch.addcmul(i, i, s, value=-2.0)
+        e = q.mul_(-2.0) if e is None else torch.mul(f, e).add_(q, alpha=-2.0)
+        torch.addcmul(o, o, torch.sigmoid(e), value=-2.0, out=hs[t])
+    return hs.neg_()
 
 
 def _backward(z, w_ih, w_hh, hs, acts, cs, tcs, dout, need_dz: bool):

@@ -802,3 +802,5 @@ def test_drop_agents_can_empty_one_route_only(data):
         assert torch.equal(raster_only[k], batch[k]), k
     with pytest.raises(ValueError, match="nothing would be removed"):
         drop_agents(batch, tracks=False, raster=False)
+    with pytest.raises(KeyError, match="the batch has no raster"):
+        drop_agents({k: v for k, v in batch.items() if k != "raster"}, tracks=False)

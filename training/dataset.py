@@ -296,6 +296,8 @@ def drop_agents(batch: dict[str, torch.Tensor], *, tracks: bool = True, raster: 
     missing = [k for k in ("neighbours", "neighbour_mask", "neighbour_class", "neighbour_cell") if k not in batch]
     if tracks and missing:
         raise KeyError(f"drop_agents: the batch has no {', '.join(missing)} (not a PredictionDataset batch)")
+    if raster and not tracks and "raster" not in batch:
+        raise KeyError("drop_agents: raster only was asked for, but the batch has no raster (nothing to remove)")
     out = dict(batch)
     if tracks:
         out["neighbours"] = torch.zeros_like(batch["neighbours"])

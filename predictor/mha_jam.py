@@ -207,7 +207,10 @@ class MHAJAMConfig(ConfigBase):
     apart, a saddle of the bilinear query-key form that the training leaves slowly (after 8 epochs
     the attention's entropy is still 6.25 nats against 6.66 for uniform). Sharper from the start
     did not help: 2.0 (entropy 6.45 at initialisation) gave minADE_1 / 5 / 10 3.77 / 2.07 / 1.50 in
-    the short ``val`` runs of ``cls_weight``, against 3.72 / 1.99 / 1.31 with the default."""
+    the short ``val`` runs of ``cls_weight``, against 3.72 / 1.99 / 1.31 with the default. 4.0 at 4
+    epochs (``results/nuscenes/agents/query-init-4epochs/``, one seed) makes the attention select,
+    67 effective cells of 784 against 688 after training, but is better on only 3 of 11 ``val``
+    metrics (minADE_5 1.22 against 1.37, minADE_1 3.69 against 3.35)."""
     state_scale: tuple[float, float, float, float, float] | None = None
     """Divide each state (x, y, v, a, yaw_rate) by these five positive numbers before the trajectory
     encoder's embedding (None: as they come, the paper's and every committed result's setting). The

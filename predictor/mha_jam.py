@@ -88,7 +88,7 @@ from .config_base import fail as _fail
 from .const_lstm import const_input_lstm
 from .losses import BEST_MODES, best_mode_losses, gaussian_params, offroad_distance
 
-__all__ = ["MHAJAMConfig", "MHAAConfig", "MHAMConfig", "MHASAMConfig", "MHAJAHConfig",
+__all__ = ["counted_neighbours", "MHAJAMConfig", "MHAAConfig", "MHAMConfig", "MHASAMConfig", "MHAJAHConfig",
            "MHAJAMOffroadConfig", "MHAJAM", "GridAttention", "VARIANTS", "PAPER_OVERRIDES", "probe_bf16",
            "social_tensor", "SparseCells", "resample_to_grid", "resampling_matrix", "SCENE_CHANNELS",
            "STATE_SCALE"]
@@ -481,6 +481,14 @@ class GridAttention(nn.Module):
         return torch.einsum("bls,bsld->bld", alpha, V), alpha
 
 
+def counted_neighbours(batch: dict[str, torch.Tensor]) -> torch.Tensor:
+    """[B, N] bool: the neighbour slots MHA-JAM counts (the module docstring's rule): a class
+    (``neighbour_class >= 0``), valid at t_pred and with a grid cell. The social tensor holds
+    these; the probes of ``scripts/`` use the same rule."""
+    cell = batch["neighbour_cell"]
+    return (batch["neighbour_class"] >= 0) & batch["neighbour_mask"][..., -1] & (cell >= 0).all(-1)
+
+
 def social_tensor(states: torch.Tensor, batch_index: torch.Tensor, cells: torch.Tensor, batch_size: int,
                   grid: tuple[int, int]) -> torch.Tensor:
     """Encoder states ``states`` [K, C] of K agents in samples ``batch_index`` [K] at grid cells
@@ -629,9 +637,9 @@ class MHAJAM(nn.Module):
         if not self.uses_agents:
             return self.encoder(hist, None), None
         nb, nmask = batch["neighbours"], batch["neighbour_mask"]
-        cls, cell = batch["neighbour_class"], batch["neighbour_cell"]
+        cell = batch["neighbour_cell"]
         M, N = c.grid
-        valid = (cls >= 0) & nmask[..., -1] & (cell[..., 0] >= 0) & (cell[..., 1] >= 0)
+        valid = counted_neighbours(batch)
         if bool(((cell[..., 0] >= M) | (cell[..., 1] >= N))[valid].any()):
             raise ValueError(f"{type(self).__name__}: neighbour_cell beyond the model's grid {c.grid}: the "
                              f"dataset's grid must equal MHAJAMConfig.grid")

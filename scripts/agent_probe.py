@@ -38,14 +38,17 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from envs.raster import CH_TARGET, CH_VSIG  # noqa: E402
+from predictor.metrics import metric_keys, per_instance_topk  # noqa: E402
+from predictor.mha_jam import STATE_SCALE as MHA_STATE_SCALE  # noqa: E402
+from predictor.mha_jam import counted_neighbours  # noqa: E402
 from training.datagen import MANEUVERS, _atomic_write_bytes  # noqa: E402
 from training.dataset import PredictionDataset  # noqa: E402
 
 #: the inputs compared, each a set of feature parts
 VARIANTS = {"history": ("history",), "history+scene": ("history", "scene"),
             "history+scene+agents": ("history", "scene", "agents")}
-#: states are divided by these before the MLP's standardisation (x, y, v, a, yaw rate), as STATE_SCALE
-STATE_SCALE = np.array([10.0, 10.0, 5.0, 1.0, 0.2], np.float32)
+#: states are divided by MHA-JAM's state scale (x, y, v, a, yaw rate), so every input is of order one
+STATE_SCALE = np.array(MHA_STATE_SCALE, np.float32)
 POOL = 10  # the scene layers are pooled to POOL x POOL cells (10x10 pixels each on the 100x100 raster)
 CLASSES = 3  # agent classes one-hot encoded (0, 1, 2; larger codes share the last)
 SPLITS = ("train", "val", "test")
@@ -66,7 +69,7 @@ def batch_features(batch: dict[str, torch.Tensor], neighbours: int = 12) -> dict
         p[:, CH_VSIG] = torch.nn.functional.adaptive_max_pool2d(r[:, CH_VSIG], POOL)
         parts["scene"] = p.reshape(B, -1).numpy()
     nb, mask, cls = batch["neighbours"].numpy(), batch["neighbour_mask"].numpy(), batch["neighbour_class"].numpy()
-    counted = (cls >= 0) & mask[..., -1]
+    counted = counted_neighbours(batch).numpy()
     dist = np.where(counted, np.hypot(nb[:, :, -1, 0], nb[:, :, -1, 1]), np.inf)
     order = np.argsort(dist, 1, kind="stable")[:, :neighbours]
     keep = np.take_along_axis(counted, order, 1)  # [B, K]
@@ -97,12 +100,14 @@ def split_features(ds: PredictionDataset, neighbours: int, n: int, chunk: int = 
 
 
 def _score(net: torch.nn.Module, x: torch.Tensor, y: torch.Tensor, maneuver: np.ndarray, modes: int) -> dict:
-    """minADE, minFDE and MissRate_2 over the ``modes`` trajectories, and minADE per maneuver."""
+    """minADE, minFDE and MissRate_2 over all ``modes`` trajectories (:mod:`predictor.metrics`, the
+    benchmark's definitions), and minADE per maneuver."""
     with torch.no_grad():
-        d = (net(x).view(-1, modes, *y.shape[1:]) - y[:, None]).norm(dim=-1)  # [n, M, F]
-    ade = d.mean(-1).min(1).values.cpu().numpy()
-    return {"minADE": float(ade.mean()), "minFDE": float(d[..., -1].min(1).values.mean()),
-            "missrate_2": float((d.max(-1).values.min(1).values > 2.0).float().mean()),
+        traj = net(x).view(-1, modes, *y.shape[1:])
+    ka, kf, km = metric_keys(modes)
+    per = per_instance_topk(traj, torch.zeros(traj.shape[:2]), y, modes)  # k = M: every mode counts
+    ade = per[ka]
+    return {"minADE": float(ade.mean()), "minFDE": float(per[kf].mean()), "missrate_2": float(per[km].mean()),
             "minADE_by_maneuver": {m: float(ade[maneuver == j].mean()) for j, m in enumerate(MANEUVERS)
                                    if (maneuver == j).any()}}
 

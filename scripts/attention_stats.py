@@ -26,6 +26,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from predictor.mha_jam import counted_neighbours  # noqa: E402
 from training.checkpoint import load_run  # noqa: E402
 from training.datagen import _atomic_write_bytes  # noqa: E402
 from training.dataset import PredictionDataset  # noqa: E402
@@ -35,9 +36,10 @@ KEYS = ("attention", "attention_agents")
 
 
 def occupied_cells(batch: dict[str, torch.Tensor], grid: tuple[int, int]) -> torch.Tensor:
-    """[B, M N] bool: the cells that hold a counted neighbour (MHA-JAM's social tensor's cells)."""
+    """[B, M N] bool: the cells that hold a counted neighbour (:func:`counted_neighbours`: the
+    social tensor's cells)."""
     M, N = grid
-    valid = (batch["neighbour_class"] >= 0) & batch["neighbour_mask"][..., -1]
+    valid = counted_neighbours(batch)
     bi, ni = valid.nonzero(as_tuple=True)
     cell = batch["neighbour_cell"][bi, ni]
     occ = torch.zeros(valid.shape[0], M * N, dtype=torch.bool)
@@ -61,7 +63,7 @@ def run_stats(run: str | Path, ds: PredictionDataset, n: int, batch_size: int, p
     model, _ = load_run(run)
     model.eval()
     grid = tuple(model.config.grid) if hasattr(model.config, "grid") else None
-    if grid is None or not hasattr(model, "attn") and not hasattr(model, "attn_map"):
+    if grid is None or not (hasattr(model, "attn") or hasattr(model, "attn_map")):
         raise ValueError(f"attention_stats: {run} is not an MHA-JAM run (no attention maps)")
     parts: dict[str, dict[str, list[np.ndarray]]] = {}
     starts = range(0, n, batch_size)

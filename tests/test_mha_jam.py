@@ -738,3 +738,14 @@ def test_scene_map_layers_read_the_static_scene_only():
         small(map_layers="static")
     with pytest.raises(ValueError, match="map_layers.*in_channels is 6"):
         small(map_layers="scene", backbone={**SMALL.get("backbone", {}), "in_channels": 6})
+
+
+def test_counted_neighbours_needs_a_class_a_valid_last_step_and_a_cell():
+    from predictor.mha_jam import counted_neighbours
+
+    cls = torch.tensor([[0, -1, 1, 0]])
+    mask = torch.tensor([[[True, True], [True, True], [True, False], [False, True]]])
+    cell = torch.tensor([[[3, 4], [3, 4], [3, 4], [-1, -1]]])
+    got = counted_neighbours({"neighbour_class": cls, "neighbour_mask": mask, "neighbour_cell": cell})
+    # slot 1: no class; slot 2: invalid at t_pred; slot 3: no cell
+    assert got.tolist() == [[True, False, False, False]]

@@ -722,7 +722,9 @@ def test_agent_probe_features_keep_the_agents_out_of_the_scene(data):
     assert np.array_equal(f["history"], g["history"]) and np.array_equal(f["scene"], g["scene"])
     assert f["agents"].any() and not g["agents"].any()
     xy = f["agents"][:, : 4 * 25].reshape(64, 4, 5, 5)[:, :, -1, :2] * ap.STATE_SCALE[:2]
-    counted = ((batch["neighbour_class"] >= 0) & batch["neighbour_mask"][..., -1]).sum(1).numpy()
+    from predictor.mha_jam import counted_neighbours
+
+    counted = counted_neighbours(batch).sum(1).numpy()
     for b in np.flatnonzero(counted >= 2):
         d = np.hypot(*xy[b, : min(4, counted[b])].T)
         assert np.all(np.diff(d) >= -1e-5), d

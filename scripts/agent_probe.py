@@ -12,16 +12,30 @@ ignore. Small MLPs, the same for every input, are trained on ``train`` and score
 
 Each MLP predicts ``M`` trajectories of the 12 future positions and is trained winner-takes-all on
 the best mode's mean displacement (M = 1: the conditional mean); the epoch with the best ``val``
-minADE is kept and scored (test is scored once, at that epoch). A gain of the third input over the
+minADE is kept and scored (test is scored once, at that epoch). Every one of the M trajectories
+counts, so these MLPs are scored on a task the benchmark's models do not face: those predict 16
+modes and are scored on their k most probable. ``--ranked L`` also trains, for each input, an MLP
+with MTP's head (L trajectories and L mode logits; smooth L1 on the mode of least average
+displacement plus cross-entropy on it, as :class:`predictor.raster_models.MTP`), kept at its best
+``val`` minADE_5 as ``jam train`` keeps a run and scored like Table I (minADE_k, minFDE_k and
+MissRate_k,2 of the k most probable for k = 1, 5, 10): MTP with the pooled scene in place of the
+CNN. A gain of the third input over the
 second is information about the future that the agents carry and a plain MLP can read. The raster's
 agent layers are left out of every input (:func:`batch_features` is unchanged by
 :func:`training.dataset.drop_agents` except for its agent part, which that empties).
 
-    python scripts/agent_probe.py --data DIR --out OUT [--modes 1,5] [--seeds 3] [--epochs 30] \
-        [--hidden 512] [--neighbours 12] [--threads 1] [--device cpu] [--max-instances N]
+    python scripts/agent_probe.py --data DIR --out OUT [--modes 1,5] [--ranked 16] [--seeds 3] \
+        [--epochs 30] [--hidden 512] [--neighbours 12] [--threads 1] [--device cpu] \
+        [--max-instances N] [--train-instances N]
+
+``--train-instances N`` trains on the first N ``train`` instances only (val and test stay whole): a
+dataset generated with a larger ``train`` split (``jam generate --config '{"split_sizes": [...]}'``;
+the other splits stay the same instances) then gives the probe's gains against the amount of
+training data.
 
 Writes ``agent_probe.json`` and ``agent_probe.md`` into OUT (the means and sds over seeds, the
-agents' gain, and minADE per maneuver on ``val``).
+agents' gain, minADE per maneuver on ``val``, and each run's ``train`` scores at its kept epoch
+on as many ``train`` instances as ``val`` has, to tell under- from overfitting).
 """
 
 from __future__ import annotations
@@ -99,24 +113,46 @@ def split_features(ds: PredictionDataset, neighbours: int, n: int, chunk: int = 
     return feats
 
 
-def _score(net: torch.nn.Module, x: torch.Tensor, y: torch.Tensor, maneuver: np.ndarray, modes: int) -> dict:
-    """minADE, minFDE and MissRate_2 over all ``modes`` trajectories (:mod:`predictor.metrics`, the
-    benchmark's definitions), and minADE per maneuver."""
+#: the k of the ranked head's scores (those up to its L), as Table I's
+RANKED_KS = (1, 5, 10)
+
+
+def _score(net: torch.nn.Module, x: torch.Tensor, y: torch.Tensor, maneuver: np.ndarray, modes: int,
+           ranked: bool = False) -> dict:
+    """Unranked: minADE, minFDE and MissRate_2 over all ``modes`` trajectories. ``ranked``: the
+    net also gives ``modes`` logits, and minADE_k, minFDE_k and MissRate_k,2 are of the k most
+    probable, k in :data:`RANKED_KS` up to ``modes`` (>= 5; ``minADE`` is then minADE_5, the kept
+    epoch's criterion).
+    Both with :mod:`predictor.metrics` (the benchmark's definitions), and minADE per maneuver."""
+    F = y.shape[1]
     with torch.no_grad():
-        traj = net(x).view(-1, modes, *y.shape[1:])
-    ka, kf, km = metric_keys(modes)
-    per = per_instance_topk(traj, torch.zeros(traj.shape[:2]), y, modes)  # k = M: every mode counts
-    ade = per[ka]
-    return {"minADE": float(ade.mean()), "minFDE": float(per[kf].mean()), "missrate_2": float(per[km].mean()),
-            "minADE_by_maneuver": {m: float(ade[maneuver == j].mean()) for j, m in enumerate(MANEUVERS)
-                                   if (maneuver == j).any()}}
+        o = net(x)
+    if ranked:
+        logits, traj = o[:, :modes], o[:, modes:].reshape(-1, modes, F, 2)
+        per = per_instance_topk(traj, logits.softmax(-1), y, [k for k in RANKED_KS if k <= modes])
+        res = {k: float(v.mean()) for k, v in per.items()}
+        ade = per["minADE_5"]
+        res["minADE"] = float(ade.mean())
+    else:
+        traj = o.view(-1, modes, F, 2)
+        ka, kf, km = metric_keys(modes)
+        per = per_instance_topk(traj, torch.zeros(traj.shape[:2]), y, modes)  # k = M: every mode counts
+        ade = per[ka]
+        res = {"minADE": float(ade.mean()), "minFDE": float(per[kf].mean()), "missrate_2": float(per[km].mean())}
+    res["minADE_by_maneuver"] = {m: float(ade[maneuver == j].mean()) for j, m in enumerate(MANEUVERS)
+                                 if (maneuver == j).any()}
+    return res
 
 
 def fit_and_score(feats: dict[str, dict[str, np.ndarray]], parts: tuple[str, ...], modes: int, seed: int, *,
                   epochs: int, hidden: int, batch_size: int = 256, lr: float = 1e-3,
-                  device: str = "cpu") -> dict[str, dict]:
+                  device: str = "cpu", ranked: bool = False) -> dict[str, dict]:
     """Train one MLP on ``feats['train']`` (the ``parts`` concatenated), keep the epoch with the
-    best ``val`` minADE, and score that epoch on val and test (:func:`_score`)."""
+    best ``val`` minADE (``ranked``: minADE_5 of the 5 most probable), and score that epoch on val,
+    test and as many train instances as val has (:func:`_score`). ``ranked``: MTP's head and loss
+    (:class:`predictor.raster_models.MTP`: ``modes`` logits next to the trajectories, smooth L1 on
+    the mode of least average displacement plus cross-entropy on that mode) instead of
+    winner-takes-all on the displacement alone."""
     torch.manual_seed(seed)
     # fed as they are, not standardised per column: every input is of order one by construction
     # (states divided by STATE_SCALE, raster values in [0, 1], masks and classes 0 or 1), and a
@@ -129,7 +165,7 @@ def fit_and_score(feats: dict[str, dict[str, np.ndarray]], parts: tuple[str, ...
     net = torch.nn.Sequential(torch.nn.Linear(X["train"].shape[1], hidden), torch.nn.ReLU(),
                               torch.nn.Linear(hidden, hidden), torch.nn.ReLU(),
                               torch.nn.Linear(hidden, hidden), torch.nn.ReLU(),
-                              torch.nn.Linear(hidden, modes * F * 2)).to(device)
+                              torch.nn.Linear(hidden, modes * (F * 2 + int(ranked)))).to(device)
     opt = torch.optim.AdamW(net.parameters(), lr, weight_decay=1e-4)
     n = X["train"].shape[0]
     bs = min(batch_size, n)
@@ -141,20 +177,30 @@ def fit_and_score(feats: dict[str, dict[str, np.ndarray]], parts: tuple[str, ...
         perm = torch.randperm(n, generator=g).to(device)
         for s in range(0, n - bs + 1, bs):
             i = perm[s:s + bs]
-            pred = net(X["train"][i]).view(bs, modes, F, 2)
-            loss = (pred - Y["train"][i][:, None]).norm(dim=-1).mean(-1).min(1).values.mean()
+            o, gt = net(X["train"][i]), Y["train"][i]
+            if ranked:
+                logits, pred = o[:, :modes], o[:, modes:].reshape(bs, modes, F, 2)
+                err = (pred.detach() - gt[:, None]).norm(dim=-1).mean(-1)  # [bs, modes]: average displacement
+                best_mode = err.argmin(1)
+                loss = (torch.nn.functional.smooth_l1_loss(pred[torch.arange(bs), best_mode], gt)
+                        + torch.nn.functional.cross_entropy(logits, best_mode))
+            else:
+                pred = o.view(bs, modes, F, 2)
+                loss = (pred - gt[:, None]).norm(dim=-1).mean(-1).min(1).values.mean()
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
             sched.step()
         net.eval()
-        v = _score(net, X["val"], Y["val"], feats["val"]["maneuver"], modes)["minADE"]
+        v = _score(net, X["val"], Y["val"], feats["val"]["maneuver"], modes, ranked)["minADE"]
         curve.append(v)
         if best is None or v < best:
             best, best_epoch = v, epoch
             best_state = {k: t.detach().clone() for k, t in net.state_dict().items()}
     net.load_state_dict(best_state)
-    scores = {s: _score(net, X[s], Y[s], feats[s]["maneuver"], modes) for s in ("val", "test")}
+    scores = {s: _score(net, X[s], Y[s], feats[s]["maneuver"], modes, ranked) for s in ("val", "test")}
+    m = min(n, X["val"].shape[0])
+    scores["train"] = _score(net, X["train"][:m], Y["train"][:m], feats["train"]["maneuver"][:m], modes, ranked)
     scores["best_epoch"] = best_epoch
     scores["val_minADE_per_epoch"] = curve
     return scores
@@ -162,67 +208,90 @@ def fit_and_score(feats: dict[str, dict[str, np.ndarray]], parts: tuple[str, ...
 
 def probe(data: str | Path, out: str | Path, *, modes: tuple[int, ...] = (1, 5), seeds: int = 3, epochs: int = 30,
           hidden: int = 512, neighbours: int = 12, max_instances: int = 0, device: str = "cpu",
-          progress: bool = True) -> dict:
-    """Run every variant for every M and seed; write ``agent_probe.json`` / ``.md`` into ``out``."""
+          progress: bool = True, ranked: int = 0, train_instances: int = 0) -> dict:
+    """Run every variant for every head (each M of ``modes``, and MTP's head of ``ranked`` modes
+    when > 0) and seed; write ``agent_probe.json`` / ``.md`` into ``out``."""
     for name, v, lo in (("--seeds", seeds, 1), ("--epochs", epochs, 1), ("--hidden", hidden, 1),
-                        ("--neighbours", neighbours, 1), ("--max-instances", max_instances, 0)):
-        if not isinstance(v, int) or v < lo:
+                        ("--neighbours", neighbours, 1), ("--max-instances", max_instances, 0),
+                        ("--ranked", ranked, 0), ("--train-instances", train_instances, 0)):
+        if not isinstance(v, int) or isinstance(v, bool) or v < lo:
             raise ValueError(f"agent_probe: {name} must be an integer >= {lo}, got {v!r}")
-    if not modes or any(not isinstance(m, int) or m < 1 for m in modes):
-        raise ValueError(f"agent_probe: --modes must be positive integers, got {modes!r}")
+    if 0 < ranked < 5:
+        raise ValueError(f"agent_probe: --ranked must be 0 (off) or >= 5 (its runs are kept at minADE_5), got {ranked}")
+    if any(not isinstance(m, int) or m < 1 for m in modes) or not (modes or ranked):
+        raise ValueError(f"agent_probe: --modes must be positive integers (or empty with --ranked), got {modes!r}")
     out = Path(out)
     t0 = time.perf_counter()
     feats, sizes = {}, {}
     for s in SPLITS:
         ds = PredictionDataset(data, s, verify=False)
         n = len(ds) if max_instances == 0 else min(len(ds), max_instances)
+        if s == "train" and train_instances:
+            if train_instances > n:
+                raise ValueError(f"agent_probe: --train-instances {train_instances} is more than the {n} train "
+                                 f"instances of {data}" + (" under --max-instances" if max_instances else ""))
+            n = train_instances
         if n == 0:
             raise ValueError(f"agent_probe: split {s!r} of {data} has no instances")
         feats[s], sizes[s] = split_features(ds, neighbours, n), n
-    runs = [(name, M, seed) for M in modes for name in VARIANTS for seed in range(seeds)]
+    heads = [(f"M{M}", M, False) for M in modes] + ([(f"ranked{ranked}", ranked, True)] if ranked else [])
+    runs = [(name, head, seed) for head in heads for name in VARIANTS for seed in range(seeds)]
     bar = None
     if progress:
         from tqdm import tqdm
         bar = tqdm(total=len(runs), desc="agent probe", unit="MLP")
     per_run = {}
-    for name, M, seed in runs:
-        per_run[f"{name}|M{M}|seed{seed}"] = fit_and_score(feats, VARIANTS[name], M, seed, epochs=epochs,
-                                                            hidden=hidden, device=device)
+    for name, (key, M, rk), seed in runs:
+        per_run[f"{name}|{key}|seed{seed}"] = fit_and_score(feats, VARIANTS[name], M, seed, epochs=epochs,
+                                                             hidden=hidden, device=device, ranked=rk)
         if bar:
             bar.update()
     if bar:
         bar.close()
-    rep = {"dataset": str(data), "instances": sizes, "modes": list(modes), "seeds": seeds, "epochs": epochs,
-           "hidden": hidden, "neighbours": neighbours,
+    rep = {"dataset": str(data), "instances": sizes, "modes": list(modes), "ranked": ranked, "seeds": seeds,
+           "epochs": epochs, "hidden": hidden, "neighbours": neighbours,
            "feature_widths": {p: int(feats["train"][p].shape[1]) for p in ("history", "scene", "agents")},
-           "seconds": time.perf_counter() - t0, "summary": summarise(per_run, modes, seeds), "runs": per_run}
+           "seconds": time.perf_counter() - t0,
+           "summary": summarise(per_run, [k for k, _, _ in heads], seeds), "runs": per_run}
     out.mkdir(parents=True, exist_ok=True)
     _atomic_write_bytes(out / "agent_probe.json", (json.dumps(rep, indent=1) + "\n").encode())
     _atomic_write_bytes(out / "agent_probe.md", markdown(rep).encode())
     return rep
 
 
-def summarise(per_run: dict, modes: tuple[int, ...], seeds: int) -> dict:
-    """Mean and sd over seeds per (variant, M, split, metric), and the agents' gain per seed pair."""
+def _metrics(head: str, run: dict) -> list[str]:
+    """The metrics a head's runs report: unranked ``minADE``, ``minFDE``, ``missrate_2``; ranked
+    the Table I keys of :func:`_score` (its ``minADE`` alias of minADE_5 left out)."""
+    if head.startswith("M"):
+        return ["minADE", "minFDE", "missrate_2"]
+    ks = [k for k in RANKED_KS if metric_keys(k)[0] in run]
+    return ([metric_keys(k)[0] for k in ks] + [metric_keys(k)[1] for k in ks]  # Table I's order
+            + [metric_keys(k)[2] for k in ks if k > 1])
+
+
+def summarise(per_run: dict, heads: list[str], seeds: int) -> dict:
+    """Mean and sd over seeds per (head, split, variant, metric), and the agents' gain per seed pair;
+    ``heads``: ``M<m>`` (winner-takes-all over m, all counted) or ``ranked<L>`` (MTP's head)."""
     summ: dict = {}
-    for M in modes:
-        for s in ("val", "test"):
+    for head in heads:
+        for s in ("val", "test", "train"):
+            metrics = _metrics(head, per_run[f"history|{head}|seed0"][s])
             for name in VARIANTS:
-                rows = [per_run[f"{name}|M{M}|seed{k}"][s] for k in range(seeds)]
-                d = summ.setdefault(f"M{M}", {}).setdefault(s, {}).setdefault(name, {})
-                for metric in ("minADE", "minFDE", "missrate_2"):
+                rows = [per_run[f"{name}|{head}|seed{k}"][s] for k in range(seeds)]
+                d = summ.setdefault(head, {}).setdefault(s, {}).setdefault(name, {})
+                for metric in metrics:
                     v = np.array([r[metric] for r in rows])
                     d[metric] = {"mean": float(v.mean()), "sd": float(v.std(ddof=1)) if seeds > 1 else 0.0}
                 d["minADE_by_maneuver"] = {m: float(np.mean([r["minADE_by_maneuver"][m] for r in rows]))
                                            for m in rows[0]["minADE_by_maneuver"]}
             gain = {}
-            for metric in ("minADE", "minFDE", "missrate_2"):
-                v = np.array([per_run[f"history+scene|M{M}|seed{k}"][s][metric]
-                              - per_run[f"history+scene+agents|M{M}|seed{k}"][s][metric] for k in range(seeds)])
+            for metric in metrics:
+                v = np.array([per_run[f"history+scene|{head}|seed{k}"][s][metric]
+                              - per_run[f"history+scene+agents|{head}|seed{k}"][s][metric] for k in range(seeds)])
                 gain[metric] = {"mean": float(v.mean()), "per_seed": v.tolist()}
-            summ[f"M{M}"][s]["agents_gain"] = gain
-        summ[f"M{M}"]["best_epoch"] = {name: [per_run[f"{name}|M{M}|seed{k}"]["best_epoch"] for k in range(seeds)]
-                                       for name in VARIANTS}
+            summ[head][s]["agents_gain"] = gain
+        summ[head]["best_epoch"] = {name: [per_run[f"{name}|{head}|seed{k}"]["best_epoch"] for k in range(seeds)]
+                                    for name in VARIANTS}
     return summ
 
 
@@ -230,47 +299,74 @@ def markdown(rep: dict) -> str:
     n = rep["instances"]
     lines = [f"# Agent probe: what an MLP reads from the agents ({n['train']} train, {n['val']} val, "
              f"{n['test']} test instances)", "",
-             f"MLPs (3 hidden layers of {rep['hidden']}), {rep['epochs']} epochs, {rep['seeds']} seeds, "
-             f"winner-takes-all over M modes; the {rep['neighbours']} nearest counted neighbours. Feature widths: "
+             f"MLPs (3 hidden layers of {rep['hidden']}), {rep['epochs']} epochs, {rep['seeds']} seeds; "
+             f"the {rep['neighbours']} nearest counted neighbours. Feature widths: "
              + ", ".join(f"{k} {v}" for k, v in rep["feature_widths"].items())
-             + ". Mean (sd) over seeds; lower is better.", ""]
+             + ". Mean (sd) over seeds; lower is better. `train`: the kept epoch scored on the first "
+             f"{min(n['train'], n['val'])} train instances.", ""]
     for M in rep["modes"]:
         S = rep["summary"][f"M{M}"]
-        lines += [f"## M = {M}", "", "| input | val minADE | val minFDE | val MissRate_2 | test minADE | test minFDE | "
-                  "test MissRate_2 | best epoch per seed |", "|---|---:|---:|---:|---:|---:|---:|---|"]
+        lines += [f"## M = {M}: winner-takes-all, all {M} scored", "",
+                  "| input | val minADE | val minFDE | val MissRate_2 | test minADE | test minFDE | "
+                  "test MissRate_2 | train minADE | best epoch per seed |",
+                  "|---|---:|---:|---:|---:|---:|---:|---:|---|"]
         for name in VARIANTS:
             cells = [f"{S[s][name][m]['mean']:.3f} ({S[s][name][m]['sd']:.3f})" for s in ("val", "test")
                      for m in ("minADE", "minFDE", "missrate_2")]
+            cells.append(f"{S['train'][name]['minADE']['mean']:.3f}")
             lines.append(f"| {name} | " + " | ".join(cells) + f" | {', '.join(map(str, S['best_epoch'][name]))} |")
         gain = [f"{S[s]['agents_gain'][m]['mean']:+.3f}" for s in ("val", "test")
-                for m in ("minADE", "minFDE", "missrate_2")]
+                for m in ("minADE", "minFDE", "missrate_2")] + [f"{S['train']['agents_gain']['minADE']['mean']:+.3f}"]
         lines += ["| **agents' gain** (scene minus scene+agents) | " + " | ".join(gain) + " | |", ""]
-        mans = list(S["val"]["history"]["minADE_by_maneuver"])
-        lines += [f"`val` minADE per maneuver (M = {M}):", "", "| input | " + " | ".join(mans) + " |",
-                  "|---|" + "---:|" * len(mans)]
-        for name in VARIANTS:
-            lines.append(f"| {name} | " + " | ".join(f"{S['val'][name]['minADE_by_maneuver'][m]:.3f}" for m in mans)
-                         + " |")
-        lines.append("")
+        lines += _maneuver_table(S, f"M = {M}")
+    if rep.get("ranked"):
+        L = rep["ranked"]
+        S = rep["summary"][f"ranked{L}"]
+        metrics = _metrics(f"ranked{L}", S["val"]["history"])
+        lines += [f"## MTP's head: {L} modes and their probabilities, the k most probable scored", "",
+                  "As Table I scores the benchmark's models (kept at the best `val` minADE_5).", ""]
+        for s in ("val", "test", "train"):
+            lines += [f"`{s}`:", "", "| input | " + " | ".join(metrics) + " | best epoch per seed |",
+                      "|---|" + "---:|" * len(metrics) + "---|"]
+            for name in VARIANTS:
+                cells = [f"{S[s][name][m]['mean']:.3f} ({S[s][name][m]['sd']:.3f})" for m in metrics]
+                lines.append(f"| {name} | " + " | ".join(cells) + f" | {', '.join(map(str, S['best_epoch'][name]))} |")
+            gain = [f"{S[s]['agents_gain'][m]['mean']:+.3f}" for m in metrics]
+            lines += ["| **agents' gain** | " + " | ".join(gain) + " | |", ""]
+        lines += _maneuver_table(S, f"MTP's head, L = {L}, minADE_5")
     return "\n".join(lines)
+
+
+def _maneuver_table(S: dict, what: str) -> list[str]:
+    mans = list(S["val"]["history"]["minADE_by_maneuver"])
+    lines = [f"`val` minADE per maneuver ({what}):", "", "| input | " + " | ".join(mans) + " |",
+             "|---|" + "---:|" * len(mans)]
+    for name in VARIANTS:
+        lines.append(f"| {name} | " + " | ".join(f"{S['val'][name]['minADE_by_maneuver'][m]:.3f}" for m in mans)
+                     + " |")
+    return lines + [""]
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--data", required=True, type=Path)
     ap.add_argument("--out", required=True, type=Path)
-    ap.add_argument("--modes", default="1,5", help="comma-separated numbers of predicted trajectories")
+    ap.add_argument("--modes", default="1,5", help="comma-separated numbers of predicted trajectories, each "
+                    "trained winner-takes-all and scored on all of them ('' for none, with --ranked)")
+    ap.add_argument("--ranked", type=int, default=0,
+                    help="also train MTP's head with this many modes and score its k most probable (0: off)")
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--epochs", type=int, default=30)
     ap.add_argument("--hidden", type=int, default=512)
     ap.add_argument("--neighbours", type=int, default=12)
     ap.add_argument("--max-instances", type=int, default=0, help="per split; 0: all")
+    ap.add_argument("--train-instances", type=int, default=0, help="train on the first N train instances (0: all)")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--quiet", action="store_true", help="no progress bar")
     args = ap.parse_args()
     try:
-        modes = tuple(int(m) for m in args.modes.split(","))
+        modes = tuple(int(m) for m in args.modes.split(",")) if args.modes.strip() else ()
     except ValueError:
         raise SystemExit(f"agent_probe: --modes must be comma-separated integers, got {args.modes!r}") from None
     if args.threads < 1:
@@ -279,7 +375,7 @@ def main() -> None:
     try:
         rep = probe(args.data, args.out, modes=modes, seeds=args.seeds, epochs=args.epochs, hidden=args.hidden,
                     neighbours=args.neighbours, max_instances=args.max_instances, device=args.device,
-                    progress=not args.quiet)
+                    progress=not args.quiet, ranked=args.ranked, train_instances=args.train_instances)
     except (ValueError, OSError) as e:
         raise SystemExit(f"agent_probe: {e}") from e
     print(markdown(rep), end="")

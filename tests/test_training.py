@@ -750,7 +750,56 @@ def test_agent_probe_trains_scores_and_reports(data, tmp_path):
         ap.probe(data, tmp_path / "bad", seeds=0, progress=False)
     with pytest.raises(ValueError, match="--modes must be positive"):
         ap.probe(data, tmp_path / "bad", modes=(0,), progress=False)
+    with pytest.raises(ValueError, match="--modes must be positive integers \\(or empty with --ranked\\)"):
+        ap.probe(data, tmp_path / "bad", modes=(), progress=False)
+    with pytest.raises(ValueError, match="--train-instances 99999 is more than the"):
+        ap.probe(data, tmp_path / "bad", train_instances=99999, progress=False)
     assert not (tmp_path / "bad").exists()
+
+
+def test_agent_probe_ranked_head_scores_the_most_probable_modes(data, tmp_path):
+    """``ranked``: MTP's head (trajectories and logits), scored on the k most probable as Table I,
+    kept at its best val minADE_5; ``train_instances`` caps the train split only."""
+    from training.dataset import PredictionDataset
+
+    ap = _agent_probe()
+    rep = ap.probe(data, tmp_path / "out", modes=(), ranked=6, seeds=1, epochs=3, hidden=16, neighbours=4,
+                   train_instances=20, progress=False)
+    n_train = len(PredictionDataset(data, "train", verify=False))
+    assert rep["instances"]["train"] == 20 < n_train and rep["instances"]["val"] > 20
+    assert len(rep["runs"]) == 3
+    for run in rep["runs"].values():
+        for s in ("val", "test", "train"):
+            r = run[s]
+            # the k most probable of 6: k = 1, 5 (10 is beyond L and left out); more modes never do worse
+            assert set(ap._metrics("ranked6", r)) == {"minADE_1", "minADE_5", "minFDE_1", "minFDE_5", "missrate_5_2"}
+            assert r["minADE_5"] <= r["minADE_1"] + 1e-9 and r["minFDE_5"] <= r["minFDE_1"] + 1e-9
+        assert run["val"]["minADE_5"] == pytest.approx(min(run["val_minADE_per_epoch"]))
+    S = rep["summary"]["ranked6"]
+    assert S["test"]["agents_gain"]["minADE_5"]["per_seed"] == [pytest.approx(
+        rep["runs"]["history+scene|ranked6|seed0"]["test"]["minADE_5"]
+        - rep["runs"]["history+scene+agents|ranked6|seed0"]["test"]["minADE_5"])]
+    md = (tmp_path / "out" / "agent_probe.md").read_text()
+    assert "## MTP's head: 6 modes" in md and "| minADE_1 | minADE_5 | minFDE_1 | minFDE_5 | missrate_5_2 |" in md
+    assert "## M = " not in md
+    # the ranked scores are the benchmark's: a net whose logits favour the worst mode scores worse at k = 1
+    y = torch.zeros(3, 2, 2)
+    traj = torch.stack([torch.full((3, 2, 2), float(i)) for i in range(6)], 1)  # mode i is i m off (x and y)
+
+    class Fixed(torch.nn.Module):
+        def __init__(self, logits):
+            super().__init__()
+            self.logits = logits
+
+        def forward(self, x):
+            return torch.cat([self.logits.expand(3, -1), traj.reshape(3, -1)], 1)
+
+    good = ap._score(Fixed(torch.tensor([[5.0, 4, 3, 2, 1, 0]])), None, y, np.zeros(3, int), 6, ranked=True)
+    bad = ap._score(Fixed(torch.tensor([[0.0, 1, 2, 3, 4, 5]])), None, y, np.zeros(3, int), 6, ranked=True)
+    assert good["minADE_1"] == pytest.approx(0.0) and bad["minADE_1"] == pytest.approx(5 * 2 ** 0.5)
+    assert good["minADE_5"] == pytest.approx(0.0) and bad["minADE_5"] == pytest.approx(2 ** 0.5)
+    with pytest.raises(ValueError, match="--ranked must be 0 \\(off\\) or >= 5"):
+        ap.probe(data, tmp_path / "bad", ranked=3, progress=False)
 
 
 def test_attention_stats_measure_selectivity_and_agent_mass(data, tmp_path):

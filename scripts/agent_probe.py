@@ -61,6 +61,10 @@ from training.dataset import PredictionDataset  # noqa: E402
 #: the inputs compared, each a set of feature parts
 VARIANTS = {"history": ("history",), "history+scene": ("history", "scene"),
             "history+scene+agents": ("history", "scene", "agents")}
+#: the optional fourth input (``--agent-set``): the same agent features through a permutation-invariant
+#: encoder (:class:`SetMLP`) instead of flat slots
+SET_VARIANT = "history+scene+agent-set"
+SET_WIDTH = 128  # width of the per-agent encoder's layers and of the pooled agent summary
 #: states are divided by MHA-JAM's state scale (x, y, v, a, yaw rate), so every input is of order one
 STATE_SCALE = np.array(MHA_STATE_SCALE, np.float32)
 POOL = 10  # the scene layers are pooled to POOL x POOL cells (10x10 pixels each on the 100x100 raster)
@@ -144,15 +148,55 @@ def _score(net: torch.nn.Module, x: torch.Tensor, y: torch.Tensor, maneuver: np.
     return res
 
 
+class SetMLP(torch.nn.Module):
+    """The probe's MLP with a DeepSets encoder of the agents (Zaheer et al. 2017): each of the
+    ``neighbours`` slots of the flat agent part (its states, step masks and class, as
+    :func:`batch_features` lays them out) goes through one shared two-layer perceptron, the
+    occupied slots' outputs are summed, and the sum joins the other inputs of the MLP. So the slot
+    order does not matter and every agent is read by the same weights, as MHA-JAM's shared encoder
+    reads them; the flat MLP must learn each slot's geometry separately."""
+
+    def __init__(self, base_width: int, neighbours: int, agent_width: int, hidden: int, out: int):
+        super().__init__()
+        if agent_width % neighbours or (agent_width // neighbours - CLASSES) % 6:
+            raise ValueError(f"SetMLP: {agent_width} agent features are not {neighbours} slots of T x (5 + 1) "
+                             f"states and masks plus {CLASSES} classes")
+        self.base, self.K = base_width, neighbours
+        self.T = (agent_width // neighbours - CLASSES) // 6
+        per = self.T * 6 + CLASSES
+        self.phi = torch.nn.Sequential(torch.nn.Linear(per, SET_WIDTH), torch.nn.ReLU(),
+                                       torch.nn.Linear(SET_WIDTH, SET_WIDTH), torch.nn.ReLU())
+        self.mlp = _mlp(base_width + SET_WIDTH, hidden, out)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        B, K, T = x.shape[0], self.K, self.T
+        base, ag = x[:, :self.base], x[:, self.base:]
+        states = ag[:, :K * T * 5].reshape(B, K, T * 5)
+        masks = ag[:, K * T * 5:K * T * 6].reshape(B, K, T)
+        cls = ag[:, K * T * 6:].reshape(B, K, CLASSES)
+        occupied = cls.sum(-1, keepdim=True) > 0  # a counted neighbour has a class; empty slots are all zero
+        h = (self.phi(torch.cat((states, masks, cls), -1)) * occupied).sum(1)
+        return self.mlp(torch.cat((base, h), 1))
+
+
+def _mlp(inp: int, hidden: int, out: int) -> torch.nn.Sequential:
+    return torch.nn.Sequential(torch.nn.Linear(inp, hidden), torch.nn.ReLU(), torch.nn.Linear(hidden, hidden),
+                               torch.nn.ReLU(), torch.nn.Linear(hidden, hidden), torch.nn.ReLU(),
+                               torch.nn.Linear(hidden, out))
+
+
 def fit_and_score(feats: dict[str, dict[str, np.ndarray]], parts: tuple[str, ...], modes: int, seed: int, *,
                   epochs: int, hidden: int, batch_size: int = 256, lr: float = 1e-3,
-                  device: str = "cpu", ranked: bool = False) -> dict[str, dict]:
+                  device: str = "cpu", ranked: bool = False, agent_set: int = 0) -> dict[str, dict]:
     """Train one MLP on ``feats['train']`` (the ``parts`` concatenated), keep the epoch with the
     best ``val`` minADE (``ranked``: minADE_5 of the 5 most probable), and score that epoch on val,
     test and as many train instances as val has (:func:`_score`). ``ranked``: MTP's head and loss
     (:class:`predictor.raster_models.MTP`: ``modes`` logits next to the trajectories, smooth L1 on
     the mode of least average displacement plus cross-entropy on that mode) instead of
-    winner-takes-all on the displacement alone."""
+    winner-takes-all on the displacement alone. ``agent_set``: the number of neighbour slots of the
+    agent part (the last of ``parts``), read through :class:`SetMLP` (0: the plain MLP)."""
+    if agent_set and parts[-1] != "agents":
+        raise ValueError(f"agent_probe: agent_set needs the agents as the last input part, got {parts}")
     torch.manual_seed(seed)
     # fed as they are, not standardised per column: every input is of order one by construction
     # (states divided by STATE_SCALE, raster values in [0, 1], masks and classes 0 or 1), and a
@@ -162,10 +206,12 @@ def fit_and_score(feats: dict[str, dict[str, np.ndarray]], parts: tuple[str, ...
     X = {s: torch.from_numpy(np.concatenate([feats[s][p] for p in parts], 1)).to(device) for s in SPLITS}
     Y = {s: torch.from_numpy(feats[s]["future"]).to(device) for s in SPLITS}
     F = Y["train"].shape[1]
-    net = torch.nn.Sequential(torch.nn.Linear(X["train"].shape[1], hidden), torch.nn.ReLU(),
-                              torch.nn.Linear(hidden, hidden), torch.nn.ReLU(),
-                              torch.nn.Linear(hidden, hidden), torch.nn.ReLU(),
-                              torch.nn.Linear(hidden, modes * (F * 2 + int(ranked)))).to(device)
+    out_width = modes * (F * 2 + int(ranked))
+    if agent_set:
+        aw = feats["train"]["agents"].shape[1]
+        net = SetMLP(X["train"].shape[1] - aw, agent_set, aw, hidden, out_width).to(device)
+    else:
+        net = _mlp(X["train"].shape[1], hidden, out_width).to(device)
     opt = torch.optim.AdamW(net.parameters(), lr, weight_decay=1e-4)
     n = X["train"].shape[0]
     bs = min(batch_size, n)
@@ -208,9 +254,10 @@ def fit_and_score(feats: dict[str, dict[str, np.ndarray]], parts: tuple[str, ...
 
 def probe(data: str | Path, out: str | Path, *, modes: tuple[int, ...] = (1, 5), seeds: int = 3, epochs: int = 30,
           hidden: int = 512, neighbours: int = 12, max_instances: int = 0, device: str = "cpu",
-          progress: bool = True, ranked: int = 0, train_instances: int = 0) -> dict:
+          progress: bool = True, ranked: int = 0, train_instances: int = 0, agent_set: bool = False) -> dict:
     """Run every variant for every head (each M of ``modes``, and MTP's head of ``ranked`` modes
-    when > 0) and seed; write ``agent_probe.json`` / ``.md`` into ``out``."""
+    when > 0) and seed; write ``agent_probe.json`` / ``.md`` into ``out``. ``agent_set``: also the
+    fourth input, :data:`SET_VARIANT`."""
     for name, v, lo in (("--seeds", seeds, 1), ("--epochs", epochs, 1), ("--hidden", hidden, 1),
                         ("--neighbours", neighbours, 1), ("--max-instances", max_instances, 0),
                         ("--ranked", ranked, 0), ("--train-instances", train_instances, 0)):
@@ -235,24 +282,28 @@ def probe(data: str | Path, out: str | Path, *, modes: tuple[int, ...] = (1, 5),
             raise ValueError(f"agent_probe: split {s!r} of {data} has no instances")
         feats[s], sizes[s] = split_features(ds, neighbours, n), n
     heads = [(f"M{M}", M, False) for M in modes] + ([(f"ranked{ranked}", ranked, True)] if ranked else [])
-    runs = [(name, head, seed) for head in heads for name in VARIANTS for seed in range(seeds)]
+    variants = list(VARIANTS) + ([SET_VARIANT] if agent_set else [])
+    runs = [(name, head, seed) for head in heads for name in variants for seed in range(seeds)]
     bar = None
     if progress:
         from tqdm import tqdm
         bar = tqdm(total=len(runs), desc="agent probe", unit="MLP")
     per_run = {}
     for name, (key, M, rk), seed in runs:
-        per_run[f"{name}|{key}|seed{seed}"] = fit_and_score(feats, VARIANTS[name], M, seed, epochs=epochs,
-                                                             hidden=hidden, device=device, ranked=rk)
+        is_set = name == SET_VARIANT
+        per_run[f"{name}|{key}|seed{seed}"] = fit_and_score(
+            feats, VARIANTS["history+scene+agents"] if is_set else VARIANTS[name], M, seed, epochs=epochs,
+            hidden=hidden, device=device, ranked=rk, agent_set=neighbours if is_set else 0)
         if bar:
             bar.update()
     if bar:
         bar.close()
-    rep = {"dataset": str(data), "instances": sizes, "modes": list(modes), "ranked": ranked, "seeds": seeds,
+    rep = {"dataset": str(data), "instances": sizes, "modes": list(modes), "ranked": ranked, "variants": variants,
+           "seeds": seeds,
            "epochs": epochs, "hidden": hidden, "neighbours": neighbours,
            "feature_widths": {p: int(feats["train"][p].shape[1]) for p in ("history", "scene", "agents")},
            "seconds": time.perf_counter() - t0,
-           "summary": summarise(per_run, [k for k, _, _ in heads], seeds), "runs": per_run}
+           "summary": summarise(per_run, [k for k, _, _ in heads], seeds, variants), "runs": per_run}
     out.mkdir(parents=True, exist_ok=True)
     _atomic_write_bytes(out / "agent_probe.json", (json.dumps(rep, indent=1) + "\n").encode())
     _atomic_write_bytes(out / "agent_probe.md", markdown(rep).encode())
@@ -269,14 +320,16 @@ def _metrics(head: str, run: dict) -> list[str]:
             + [metric_keys(k)[2] for k in ks if k > 1])
 
 
-def summarise(per_run: dict, heads: list[str], seeds: int) -> dict:
-    """Mean and sd over seeds per (head, split, variant, metric), and the agents' gain per seed pair;
-    ``heads``: ``M<m>`` (winner-takes-all over m, all counted) or ``ranked<L>`` (MTP's head)."""
+def summarise(per_run: dict, heads: list[str], seeds: int, variants: list[str] | None = None) -> dict:
+    """Mean and sd over seeds per (head, split, variant, metric), and the agents' gain per seed pair
+    (``agents_gain``; ``agent_set_gain`` for :data:`SET_VARIANT`); ``heads``: ``M<m>``
+    (winner-takes-all over m, all counted) or ``ranked<L>`` (MTP's head)."""
+    variants = variants or list(VARIANTS)
     summ: dict = {}
     for head in heads:
         for s in ("val", "test", "train"):
             metrics = _metrics(head, per_run[f"history|{head}|seed0"][s])
-            for name in VARIANTS:
+            for name in variants:
                 rows = [per_run[f"{name}|{head}|seed{k}"][s] for k in range(seeds)]
                 d = summ.setdefault(head, {}).setdefault(s, {}).setdefault(name, {})
                 for metric in metrics:
@@ -284,23 +337,33 @@ def summarise(per_run: dict, heads: list[str], seeds: int) -> dict:
                     d[metric] = {"mean": float(v.mean()), "sd": float(v.std(ddof=1)) if seeds > 1 else 0.0}
                 d["minADE_by_maneuver"] = {m: float(np.mean([r["minADE_by_maneuver"][m] for r in rows]))
                                            for m in rows[0]["minADE_by_maneuver"]}
-            gain = {}
-            for metric in metrics:
-                v = np.array([per_run[f"history+scene|{head}|seed{k}"][s][metric]
-                              - per_run[f"history+scene+agents|{head}|seed{k}"][s][metric] for k in range(seeds)])
-                gain[metric] = {"mean": float(v.mean()), "per_seed": v.tolist()}
-            summ[head][s]["agents_gain"] = gain
+            for key, with_agents in (("agents_gain", "history+scene+agents"), ("agent_set_gain", SET_VARIANT)):
+                if with_agents not in variants:
+                    continue
+                gain = {}
+                for metric in metrics:
+                    v = np.array([per_run[f"history+scene|{head}|seed{k}"][s][metric]
+                                  - per_run[f"{with_agents}|{head}|seed{k}"][s][metric] for k in range(seeds)])
+                    gain[metric] = {"mean": float(v.mean()), "per_seed": v.tolist()}
+                summ[head][s][key] = gain
         summ[head]["best_epoch"] = {name: [per_run[f"{name}|{head}|seed{k}"]["best_epoch"] for k in range(seeds)]
-                                    for name in VARIANTS}
+                                    for name in variants}
     return summ
+
+
+_GAIN_ROWS = (("agents_gain", "**agents' gain** (scene minus scene+agents)"),
+              ("agent_set_gain", "**agent-set gain** (scene minus scene+agent-set)"))
 
 
 def markdown(rep: dict) -> str:
     n = rep["instances"]
+    variants = rep.get("variants", list(VARIANTS))
     lines = [f"# Agent probe: what an MLP reads from the agents ({n['train']} train, {n['val']} val, "
              f"{n['test']} test instances)", "",
              f"MLPs (3 hidden layers of {rep['hidden']}), {rep['epochs']} epochs, {rep['seeds']} seeds; "
-             f"the {rep['neighbours']} nearest counted neighbours. Feature widths: "
+             f"the {rep['neighbours']} nearest counted neighbours"
+             + (f" (`agent-set`: the same agent features through a shared per-agent encoder of {SET_WIDTH} units, "
+                "summed)" if SET_VARIANT in variants else "") + ". Feature widths: "
              + ", ".join(f"{k} {v}" for k, v in rep["feature_widths"].items())
              + ". Mean (sd) over seeds; lower is better. `train`: the kept epoch scored on the first "
              f"{min(n['train'], n['val'])} train instances.", ""]
@@ -310,15 +373,18 @@ def markdown(rep: dict) -> str:
                   "| input | val minADE | val minFDE | val MissRate_2 | test minADE | test minFDE | "
                   "test MissRate_2 | train minADE | best epoch per seed |",
                   "|---|---:|---:|---:|---:|---:|---:|---:|---|"]
-        for name in VARIANTS:
+        for name in variants:
             cells = [f"{S[s][name][m]['mean']:.3f} ({S[s][name][m]['sd']:.3f})" for s in ("val", "test")
                      for m in ("minADE", "minFDE", "missrate_2")]
             cells.append(f"{S['train'][name]['minADE']['mean']:.3f}")
             lines.append(f"| {name} | " + " | ".join(cells) + f" | {', '.join(map(str, S['best_epoch'][name]))} |")
-        gain = [f"{S[s]['agents_gain'][m]['mean']:+.3f}" for s in ("val", "test")
-                for m in ("minADE", "minFDE", "missrate_2")] + [f"{S['train']['agents_gain']['minADE']['mean']:+.3f}"]
-        lines += ["| **agents' gain** (scene minus scene+agents) | " + " | ".join(gain) + " | |", ""]
-        lines += _maneuver_table(S, f"M = {M}")
+        for key, label in _GAIN_ROWS:
+            if key in S["val"]:
+                gain = [f"{S[s][key][m]['mean']:+.3f}" for s in ("val", "test")
+                        for m in ("minADE", "minFDE", "missrate_2")] + [f"{S['train'][key]['minADE']['mean']:+.3f}"]
+                lines.append(f"| {label} | " + " | ".join(gain) + " | |")
+        lines.append("")
+        lines += _maneuver_table(S, f"M = {M}", variants)
     if rep.get("ranked"):
         L = rep["ranked"]
         S = rep["summary"][f"ranked{L}"]
@@ -328,20 +394,22 @@ def markdown(rep: dict) -> str:
         for s in ("val", "test", "train"):
             lines += [f"`{s}`:", "", "| input | " + " | ".join(metrics) + " | best epoch per seed |",
                       "|---|" + "---:|" * len(metrics) + "---|"]
-            for name in VARIANTS:
+            for name in variants:
                 cells = [f"{S[s][name][m]['mean']:.3f} ({S[s][name][m]['sd']:.3f})" for m in metrics]
                 lines.append(f"| {name} | " + " | ".join(cells) + f" | {', '.join(map(str, S['best_epoch'][name]))} |")
-            gain = [f"{S[s]['agents_gain'][m]['mean']:+.3f}" for m in metrics]
-            lines += ["| **agents' gain** | " + " | ".join(gain) + " | |", ""]
-        lines += _maneuver_table(S, f"MTP's head, L = {L}, minADE_5")
+            for key, label in _GAIN_ROWS:
+                if key in S[s]:
+                    lines.append(f"| {label} | " + " | ".join(f"{S[s][key][m]['mean']:+.3f}" for m in metrics) + " | |")
+            lines.append("")
+        lines += _maneuver_table(S, f"MTP's head, L = {L}, minADE_5", variants)
     return "\n".join(lines)
 
 
-def _maneuver_table(S: dict, what: str) -> list[str]:
+def _maneuver_table(S: dict, what: str, variants: list[str]) -> list[str]:
     mans = list(S["val"]["history"]["minADE_by_maneuver"])
     lines = [f"`val` minADE per maneuver ({what}):", "", "| input | " + " | ".join(mans) + " |",
              "|---|" + "---:|" * len(mans)]
-    for name in VARIANTS:
+    for name in variants:
         lines.append(f"| {name} | " + " | ".join(f"{S['val'][name]['minADE_by_maneuver'][m]:.3f}" for m in mans)
                      + " |")
     return lines + [""]
@@ -361,6 +429,8 @@ def main() -> None:
     ap.add_argument("--neighbours", type=int, default=12)
     ap.add_argument("--max-instances", type=int, default=0, help="per split; 0: all")
     ap.add_argument("--train-instances", type=int, default=0, help="train on the first N train instances (0: all)")
+    ap.add_argument("--agent-set", action="store_true",
+                    help=f"also the input {SET_VARIANT}: the agents through a shared per-agent encoder, summed")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -375,7 +445,8 @@ def main() -> None:
     try:
         rep = probe(args.data, args.out, modes=modes, seeds=args.seeds, epochs=args.epochs, hidden=args.hidden,
                     neighbours=args.neighbours, max_instances=args.max_instances, device=args.device,
-                    progress=not args.quiet, ranked=args.ranked, train_instances=args.train_instances)
+                    progress=not args.quiet, ranked=args.ranked, train_instances=args.train_instances,
+                    agent_set=args.agent_set)
     except (ValueError, OSError) as e:
         raise SystemExit(f"agent_probe: {e}") from e
     print(markdown(rep), end="")

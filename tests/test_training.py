@@ -802,6 +802,49 @@ def test_agent_probe_ranked_head_scores_the_most_probable_modes(data, tmp_path):
         ap.probe(data, tmp_path / "bad", ranked=3, progress=False)
 
 
+def test_agent_probe_set_encoder_ignores_slot_order_and_empty_slots(data, tmp_path):
+    """The agent-set input reads the agents as a set: permuting the slots, or adding an empty
+    slot's zeros in place of another empty one, leaves its output unchanged; a present agent
+    changes it. The probe runs it as a fourth input with its own gain row."""
+    from training.dataset import PredictionDataset
+
+    ap = _agent_probe()
+    K = 4
+    f = ap.batch_features(PredictionDataset(data, "train", verify=False).__getitems__(list(range(64))), K)
+    torch.manual_seed(0)
+    net = ap.SetMLP(f["history"].shape[1], K, f["agents"].shape[1], 16, 6).eval()
+    T = net.T
+
+    def layout(ag):  # [B, K, T*5 + T + CLASSES] per slot -> the flat part
+        return np.concatenate([ag[..., :T * 5].reshape(len(ag), -1), ag[..., T * 5:T * 6].reshape(len(ag), -1),
+                               ag[..., T * 6:].reshape(len(ag), -1)], 1)
+
+    per_slot = np.concatenate([f["agents"][:, :K * T * 5].reshape(64, K, T * 5),
+                               f["agents"][:, K * T * 5:K * T * 6].reshape(64, K, T),
+                               f["agents"][:, K * T * 6:].reshape(64, K, ap.CLASSES)], -1)
+    assert np.array_equal(layout(per_slot), f["agents"])
+    x = lambda ag: torch.from_numpy(np.concatenate([f["history"], ag], 1))  # noqa: E731
+    with torch.no_grad():
+        y = net(x(f["agents"]))
+        assert torch.allclose(net(x(layout(per_slot[:, ::-1]))), y, atol=1e-5)
+        junk = per_slot.copy()
+        empty = junk[..., T * 6:].sum(-1) == 0
+        junk[..., :T * 5][empty] = 7.0  # states in an empty slot (no class) are not read
+        assert torch.allclose(net(x(layout(junk))), y, atol=1e-6)
+        with_agent = per_slot.copy()
+        b = int(np.flatnonzero(empty[:, 0])[0])
+        with_agent[b, 0, T * 6] = 1.0  # a class: the slot now holds an agent
+        with_agent[b, 0, :T * 5] = 0.5
+        assert not torch.allclose(net(x(layout(with_agent)))[b], y[b])
+    rep = ap.probe(data, tmp_path / "out", modes=(1,), seeds=1, epochs=1, hidden=16, neighbours=K, agent_set=True,
+                   progress=False)
+    assert rep["variants"][-1] == ap.SET_VARIANT and len(rep["runs"]) == 4
+    assert "agent_set_gain" in rep["summary"]["M1"]["test"]
+    assert "| **agent-set gain** (scene minus scene+agent-set) |" in (tmp_path / "out" / "agent_probe.md").read_text()
+    with pytest.raises(ValueError, match="not 5 slots"):
+        ap.SetMLP(10, 5, 101, 8, 2)
+
+
 def test_attention_stats_measure_selectivity_and_agent_mass(data, tmp_path):
     import importlib.util
 

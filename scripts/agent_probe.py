@@ -26,7 +26,11 @@ agent layers are left out of every input (:func:`batch_features` is unchanged by
 
     python scripts/agent_probe.py --data DIR --out OUT [--modes 1,5] [--ranked 16] [--seeds 3] \
         [--epochs 30] [--hidden 512] [--neighbours 12] [--threads 1] [--device cpu] \
-        [--max-instances N] [--train-instances N]
+        [--max-instances N] [--train-instances N] [--agent-set]
+
+``--agent-set`` adds a fourth input, ``history+scene+agent-set``: the same agent features read by
+a DeepSets encoder (:class:`SetMLP`: one perceptron shared by every neighbour slot, the occupied
+slots summed) instead of as flat slots.
 
 ``--train-instances N`` trains on the first N ``train`` instances only (val and test stay whole): a
 dataset generated with a larger ``train`` split (``jam generate --config '{"split_sizes": [...]}'``;

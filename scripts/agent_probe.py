@@ -68,6 +68,8 @@ VARIANTS = {"history": ("history",), "history+scene": ("history", "scene"),
 #: the optional fourth input (``--agent-set``): the same agent features through a permutation-invariant
 #: encoder (:class:`SetMLP`) instead of flat slots
 SET_VARIANT = "history+scene+agent-set"
+#: every input's feature parts (the set input reads the same parts as the flat one)
+PARTS = {**VARIANTS, SET_VARIANT: VARIANTS["history+scene+agents"]}
 SET_WIDTH = 128  # width of the per-agent encoder's layers and of the pooled agent summary
 #: states are divided by MHA-JAM's state scale (x, y, v, a, yaw rate), so every input is of order one
 STATE_SCALE = np.array(MHA_STATE_SCALE, np.float32)
@@ -191,16 +193,16 @@ def _mlp(inp: int, hidden: int, out: int) -> torch.nn.Sequential:
 
 def fit_and_score(feats: dict[str, dict[str, np.ndarray]], parts: tuple[str, ...], modes: int, seed: int, *,
                   epochs: int, hidden: int, batch_size: int = 256, lr: float = 1e-3,
-                  device: str = "cpu", ranked: bool = False, agent_set: int = 0) -> dict[str, dict]:
+                  device: str = "cpu", ranked: bool = False, set_slots: int = 0) -> dict[str, dict]:
     """Train one MLP on ``feats['train']`` (the ``parts`` concatenated), keep the epoch with the
     best ``val`` minADE (``ranked``: minADE_5 of the 5 most probable), and score that epoch on val,
     test and as many train instances as val has (:func:`_score`). ``ranked``: MTP's head and loss
     (:class:`predictor.raster_models.MTP`: ``modes`` logits next to the trajectories, smooth L1 on
     the mode of least average displacement plus cross-entropy on that mode) instead of
-    winner-takes-all on the displacement alone. ``agent_set``: the number of neighbour slots of the
+    winner-takes-all on the displacement alone. ``set_slots``: the number of neighbour slots of the
     agent part (the last of ``parts``), read through :class:`SetMLP` (0: the plain MLP)."""
-    if agent_set and parts[-1] != "agents":
-        raise ValueError(f"agent_probe: agent_set needs the agents as the last input part, got {parts}")
+    if set_slots and parts[-1] != "agents":
+        raise ValueError(f"agent_probe: set_slots needs the agents as the last input part, got {parts}")
     torch.manual_seed(seed)
     # fed as they are, not standardised per column: every input is of order one by construction
     # (states divided by STATE_SCALE, raster values in [0, 1], masks and classes 0 or 1), and a
@@ -211,9 +213,9 @@ def fit_and_score(feats: dict[str, dict[str, np.ndarray]], parts: tuple[str, ...
     Y = {s: torch.from_numpy(feats[s]["future"]).to(device) for s in SPLITS}
     F = Y["train"].shape[1]
     out_width = modes * (F * 2 + int(ranked))
-    if agent_set:
+    if set_slots:
         aw = feats["train"]["agents"].shape[1]
-        net = SetMLP(X["train"].shape[1] - aw, agent_set, aw, hidden, out_width).to(device)
+        net = SetMLP(X["train"].shape[1] - aw, set_slots, aw, hidden, out_width).to(device)
     else:
         net = _mlp(X["train"].shape[1], hidden, out_width).to(device)
     opt = torch.optim.AdamW(net.parameters(), lr, weight_decay=1e-4)
@@ -294,10 +296,9 @@ def probe(data: str | Path, out: str | Path, *, modes: tuple[int, ...] = (1, 5),
         bar = tqdm(total=len(runs), desc="agent probe", unit="MLP")
     per_run = {}
     for name, (key, M, rk), seed in runs:
-        is_set = name == SET_VARIANT
         per_run[f"{name}|{key}|seed{seed}"] = fit_and_score(
-            feats, VARIANTS["history+scene+agents"] if is_set else VARIANTS[name], M, seed, epochs=epochs,
-            hidden=hidden, device=device, ranked=rk, agent_set=neighbours if is_set else 0)
+            feats, PARTS[name], M, seed, epochs=epochs, hidden=hidden, device=device, ranked=rk,
+            set_slots=neighbours if name == SET_VARIANT else 0)
         if bar:
             bar.update()
     if bar:

@@ -678,11 +678,14 @@ class MHAJAM(nn.Module):
             cells = torch.cat((cells, xy[None].expand(cells.shape[0], -1, -1)), -1)
         return cells, U
 
-    def forward(self, batch: dict[str, torch.Tensor], top: int | None = None) -> dict[str, torch.Tensor]:
+    def forward(self, batch: dict[str, torch.Tensor], top: int | None = None,
+                classifier_input: bool = False) -> dict[str, torch.Tensor]:
         """All L modes; with ``top=m``, only the m most probable, most probable first, and only those
         decoded (the mode probabilities come from the contexts z before any decoding, so this equals
         the full forward's top m exactly, at m / L of the decoder's cost: the RL feature's path).
-        ``probs`` then stay the probabilities over all L modes."""
+        ``probs`` then stay the probabilities over all L modes. ``classifier_input``: also return
+        ``classifier_input`` [B, L zdim], the concatenated z_l the mode classifier reads (all L modes,
+        whatever ``top``; ``jam refit-classifier``)."""
         c = self.config
         hT, soc = self._agents(batch)
         fmap, U = self._map(batch) if self.uses_map else (None, None)
@@ -703,7 +706,10 @@ class MHAJAM(nn.Module):
         if self.mix is not None:
             A = self.mix(A.reshape(B, -1)).view(B, L, -1)
         z = torch.cat((hT[:, None].expand(-1, L, -1).to(A.dtype), A), -1)  # [B, L, zdim]
-        logits = self.prob(z.reshape(B, -1))
+        zc = z.reshape(B, -1)
+        if classifier_input:
+            out["classifier_input"] = zc
+        logits = self.prob(zc)
         logits = logits if logits.dtype in (torch.float32, torch.float64) else logits.float()
         probs = logits.softmax(-1)
         alpha = alpha.view(B, L, M, N)

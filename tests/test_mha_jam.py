@@ -749,3 +749,18 @@ def test_counted_neighbours_needs_a_class_a_valid_last_step_and_a_cell():
     got = counted_neighbours({"neighbour_class": cls, "neighbour_mask": mask, "neighbour_cell": cell})
     # slot 1: no class; slot 2: invalid at t_pred; slot 3: no cell
     assert got.tolist() == [[True, False, False, False]]
+
+
+
+def test_classifier_input_is_what_the_mode_classifier_reads():
+    """``classifier_input`` (``jam refit-classifier``'s features): the concatenated z_l the mode
+    classifier maps to the logits, for all modes whatever ``top``, and only when asked for."""
+    b = batch()
+    m = small().eval()
+    with torch.no_grad():
+        o = m(b, classifier_input=True)
+        top = m(b, top=2, classifier_input=True)
+        assert torch.allclose(m.prob(o["classifier_input"]), o["logits"])
+        assert "classifier_input" not in m(b)
+    assert torch.equal(top["classifier_input"], o["classifier_input"])
+    assert o["classifier_input"].shape == (b["history"].shape[0], m.prob[0].in_features)

@@ -898,3 +898,76 @@ def test_drop_agents_can_empty_one_route_only(data):
         drop_agents(batch, tracks=False, raster=False)
     with pytest.raises(KeyError, match="the batch has no raster"):
         drop_agents({k: v for k, v in batch.items() if k != "raster"}, tracks=False)
+
+
+def test_refit_classifier_refits_only_the_mode_classifier(data, tmp_path):
+    """jam refit-classifier: a new run whose weights equal the source's except the mode classifier's,
+    whose trajectories are the source's, whose kept epoch is the best val minADE_5 of its history,
+    and whose recorded val metrics are what jam evaluate measures on val with the written run."""
+    from training import refit as R
+
+    cfg = {"model": {"hidden": 16, "modes": 4, "backbone": {"widths": [8, 8, 16]}}}
+    src = tmp_path / "mha"
+    train(data, "mha-jam", _cfg(epochs=1, **cfg), src, progress=False)
+    out = tmp_path / "refit"
+    assert jam(["refit-classifier", "--run", str(src), "--data", str(data), "--out", str(out), "--epochs", "3",
+                "--workers", "0", "--quiet"]) == 0
+    assert sorted(p.name for p in out.iterdir()) == ["best.pt", "config.json", "metrics.jsonl", "refit.json"]
+    assert not list(tmp_path.glob(".*refit-tmp"))
+    a, _ = load_run(src)
+    b, ck = load_run(out)
+    sa, sb = a.state_dict(), b.state_dict()
+    assert sa.keys() == sb.keys()
+    for k in sa:
+        assert torch.equal(sa[k], sb[k]) == (not k.startswith("prob.")), k
+    assert ck["state"]["refit"]["epochs"] == 3 and json.loads((out / "config.json").read_text())["refit_classifier"]
+    from training.dataset import PredictionDataset, collate
+
+    ds = PredictionDataset(data, "val", verify=False)
+    batch = collate([ds[i] for i in range(8)])
+    with torch.no_grad():
+        oa, ob = a(batch, classifier_input=True), b(batch)
+    assert torch.equal(oa["traj"], ob["traj"])  # the modes are the same, only their ranking may change
+    assert torch.allclose(a.prob(oa["classifier_input"]), oa["logits"])  # what the classifier reads
+    hist = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
+    summary = json.loads((out / "refit.json").read_text())
+    assert [h["epoch"] for h in hist] == [1, 2, 3]
+    assert summary["kept_epoch"] == min(hist, key=lambda h: h["minADE_5"])["epoch"]
+    rep = evaluate(data, [str(out)], tmp_path / "ev", split="val", workers=0, progress=False)
+    (got,) = rep["curves"].values()
+    assert abs(got["minADE_5"] - summary["val_after"]["minADE_5"]) < 1e-5
+    assert abs(got["minADE_1"] - summary["val_after"]["minADE_1"]) < 1e-5
+
+    # bad inputs name what is at fault, and nothing is written
+    with pytest.raises(ValueError, match="not an empty folder"):
+        R.refit_classifier(src, data, out, epochs=1, workers=0, progress=False)
+    with pytest.raises(ValueError, match="is the source run"):
+        R.refit_classifier(src, data, src, epochs=1, workers=0, progress=False)
+    for kw, what in (({"epochs": 0}, "--epochs"), ({"lr": -1.0}, "--lr"), ({"batch_size": 0}, "--batch-size")):
+        with pytest.raises(ValueError, match=what):
+            R.refit_classifier(src, data, tmp_path / "bad", workers=0, progress=False, **kw)
+    mtp = tmp_path / "mtp"
+    train(data, "mtp", _cfg(epochs=1), mtp, progress=False)
+    with pytest.raises(ValueError, match="'mtp' run; only MHA-JAM"):
+        R.refit_classifier(mtp, data, tmp_path / "bad", epochs=1, workers=0, progress=False)
+    assert not (tmp_path / "bad").exists()
+
+
+def test_refit_classifier_leaves_no_partial_run(data, tmp_path, monkeypatch):
+    from training import refit as R
+
+    cfg = {"model": {"hidden": 16, "modes": 4, "backbone": {"widths": [8, 8, 16]}}}
+    src = tmp_path / "mha"
+    train(data, "mha-jam", _cfg(epochs=1, **cfg), src, progress=False)
+    out = tmp_path / "refit"
+    out.mkdir()  # an empty folder may be the target
+
+    def broken(ck, path):
+        path.write_bytes(b"partial")
+        raise OSError("disk full")
+
+    monkeypatch.setattr(R, "save_checkpoint", broken)
+    with pytest.raises(OSError, match="disk full"):
+        R.refit_classifier(src, data, out, epochs=1, workers=0, progress=False)
+    assert out.is_dir() and not any(out.iterdir())
+    assert not list(tmp_path.glob(".*refit-tmp"))

@@ -195,6 +195,18 @@ def _visualize(args: argparse.Namespace) -> int:
     return 0
 
 
+def _refit(args: argparse.Namespace) -> int:
+    from .refit import markdown, refit_classifier
+
+    summary = refit_classifier(args.run, args.data, args.out, epochs=args.epochs, lr=args.lr,
+                               batch_size=args.batch_size, seed=args.seed, device=args.device,
+                               workers=args.workers, progress=not args.quiet)
+    print(markdown(summary), end="")
+    print(f"kept epoch {summary['kept_epoch']} of {summary['epochs']} (best val {summary['select_metric']}); "
+          f"wrote the run {args.out}")
+    return 0
+
+
 def _evaluate(args: argparse.Namespace) -> int:
     from .evaluate import TABLE1_METRICS, evaluate
 
@@ -365,6 +377,19 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--device", default="cpu")
     v.add_argument("--quiet", action="store_true")
     v.set_defaults(func=_visualize)
+    f = sub.add_parser("refit-classifier", help="fit a trained MHA-JAM's mode classifier again, alone, on the "
+                       "frozen model (the paper's L_cl; the epoch of best val select metric is kept)")
+    f.add_argument("--run", required=True, help="run folder of an MHA-JAM model (or a variant); its best.pt")
+    f.add_argument("--data", required=True, help="the dataset the run was trained on")
+    f.add_argument("--out", required=True, help="new run folder (must not exist or be empty)")
+    f.add_argument("--epochs", type=int, default=80)
+    f.add_argument("--lr", type=float, default=1e-3, help="Adam's learning rate (cosine to 0 over the epochs)")
+    f.add_argument("--batch-size", type=int, default=256)
+    f.add_argument("--seed", type=int, default=0)
+    f.add_argument("--device", default="cpu")
+    f.add_argument("--workers", type=int, default=2, help="DataLoader worker processes of the context pass")
+    f.add_argument("--quiet", action="store_true")
+    f.set_defaults(func=_refit)
     r = sub.add_parser("rl", help="the PPO ego policy with or without the predictor feature")
     rsub = r.add_subparsers(dest="rl_command", required=True)
     rt = rsub.add_parser("train", help="train a PPO ego policy (TorchRL Collector, GAE, ClipPPOLoss)")

@@ -1,0 +1,239 @@
+"""``jam refit-classifier``: fit a trained MHA-JAM's mode classifier again, alone, on the frozen model.
+
+The mode probabilities (the paper's two fully connected layers over the concatenated contexts z_l)
+are trained jointly with everything else, against a moving target (l*, the mode of least NLL,
+changes as the decoder learns). Measured on the 20-epoch ``results/nuscenes/default20-scaled`` run:
+at its end 198 of the head's 256 ReLU units were dead (never active on any ``val`` instance), and
+its ``train`` cross-entropy was 2.33 nats, against ln 16 = 2.77 for a uniform guess; a fresh head
+fitted to the frozen model's contexts reaches 1.80 (``results/nuscenes/refit/``).
+
+This refits that head with the paper's own L_cl (cross-entropy on l*, chosen as the run was
+trained, ``MHAJAMConfig.best_mode``), with every other weight frozen: the contexts z and the
+targets l* of the run's ``train`` split are computed once in eval mode, a freshly initialised head
+is trained on them with Adam and a cosine schedule, and the epoch with the best ``val`` select
+metric of the run's training config (minADE_5 by default) is kept. The trajectories are untouched:
+only which modes rank first changes. Not the paper's procedure (it trains once, jointly); the
+refit run records what it did, and its history is in ``metrics.jsonl``: per epoch the ``val``
+metrics, the ``val`` L_cl and the ``train`` L_cl (on the first as many ``train`` instances as
+``val`` has).
+
+The output is a run folder like ``jam train``'s (``best.pt``, ``config.json``, ``metrics.jsonl``,
+plus ``refit.json``) that ``jam evaluate``, ``jam visualize`` and the RL feature load as any run;
+it has no ``last.pt``, so it cannot be resumed as a training run. It is written under a temporary
+name and renamed into place whole.
+
+The contexts are kept in memory: ``L x (64 + context size)`` floats per ``train`` instance (8 KB
+at the default sizes: 260 MB for the ``nuscenes`` preset's 32,186).
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import math
+import os
+import shutil
+from pathlib import Path
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+
+from predictor.losses import best_mode_losses
+from predictor.metrics import topk_metrics
+from predictor.mha_jam import MHAJAM
+
+from .checkpoint import check_same_data, data_identity, load_checkpoint, model_from_checkpoint, save_checkpoint
+from .config import VAL_KS
+from .dataset import PredictionDataset, collate
+from .distributed import resolve_device
+
+__all__ = ["refit_classifier", "classifier_features"]
+
+
+def _check_args(epochs: int, lr: float, batch_size: int, workers: int) -> None:
+    for name, v, lo in (("--epochs", epochs, 1), ("--batch-size", batch_size, 1), ("--workers", workers, 0)):
+        if isinstance(v, bool) or not isinstance(v, int) or v < lo:
+            raise ValueError(f"refit-classifier: {name} must be an integer >= {lo}, got {v!r}")
+    if not (isinstance(lr, (int, float)) and math.isfinite(lr) and lr > 0):
+        raise ValueError(f"refit-classifier: --lr must be a positive number, got {lr!r}")
+
+
+@torch.no_grad()
+def classifier_features(model: torch.nn.Module, ds: PredictionDataset, *, batch_size: int = 128, workers: int = 0,
+                        device: torch.device | str = "cpu", keep_traj: bool = False, progress: bool = False,
+                        desc: str = "") -> dict[str, torch.Tensor]:
+    """Over the whole split ``ds``, in eval mode: ``z`` [n, L zdim] (the mode classifier's input),
+    ``best`` [n] (l*, as the model's loss chooses it), ``logits`` [n, L] (the model's own) and, with
+    ``keep_traj``, ``traj`` [n, L, F, 2] and ``future`` [n, F, 2] (all on the CPU, float32)."""
+    from tqdm import tqdm
+
+    model.eval()
+    dl = torch.utils.data.DataLoader(ds, batch_size=batch_size, shuffle=False, num_workers=workers,
+                                     collate_fn=collate)
+    parts: dict[str, list[torch.Tensor]] = {}
+    select = model.config.best_mode
+    for batch in tqdm(dl, desc=desc or "contexts", unit="batch", disable=not progress, dynamic_ncols=True):
+        batch = {k: v.to(device) for k, v in batch.items()}
+        o = model(batch, classifier_input=True)
+        gauss = o["gauss"].float()
+        best = best_mode_losses(gauss, o["logits"].float(), batch["future"], select=select)[2]
+        got = {"z": o["classifier_input"].float(), "best": best, "logits": o["logits"].float()}
+        if keep_traj:
+            got |= {"traj": o["traj"].float(), "future": batch["future"].float()}
+        for k, v in got.items():
+            parts.setdefault(k, []).append(v.cpu())
+    return {k: torch.cat(v) for k, v in parts.items()}
+
+
+def _scores(head: torch.nn.Module, z: torch.Tensor, best: torch.Tensor,
+            chunk: int = 4096) -> tuple[torch.Tensor, float]:
+    """The head's logits over ``z`` (in chunks) and its mean cross-entropy against ``best``."""
+    with torch.no_grad():
+        lg = torch.cat([head(z[i:i + chunk]) for i in range(0, len(z), chunk)]) if len(z) else z.new_zeros(0)
+    return lg, float(F.cross_entropy(lg, best)) if len(z) else float("nan")
+
+
+def _val_metrics(traj: torch.Tensor, logits: torch.Tensor, future: torch.Tensor) -> dict[str, float]:
+    # ranked by the logits, as jam train's validation and jam evaluate rank (no softmax ties)
+    return topk_metrics(traj.numpy(), logits.cpu().double().numpy(), future.numpy(), VAL_KS)
+
+
+def refit_classifier(run: str | os.PathLike, data: str | os.PathLike, out: str | os.PathLike, *, epochs: int = 80,
+                     lr: float = 1e-3, batch_size: int = 256, seed: int = 0, device: str = "cpu", workers: int = 2,
+                     progress: bool = True) -> dict[str, Any]:
+    """Refit the mode classifier of the MHA-JAM run ``run`` (its ``best.pt``) on the dataset it was
+    trained on (``data``: checked by its fingerprint) and write the refit run to ``out``; returns
+    the summary written to ``out/refit.json``."""
+    from tqdm import tqdm
+
+    _check_args(epochs, lr, batch_size, workers)
+    run, out = Path(run), Path(out)
+    if out.resolve() == run.resolve():
+        raise ValueError(f"refit-classifier: --out {out} is the source run; write the refit run elsewhere")
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise ValueError(f"refit-classifier: --out {out} exists and is not an empty folder; choose another --out")
+    ck = load_checkpoint(run / "best.pt")
+    model = model_from_checkpoint(ck)
+    if not isinstance(model, MHAJAM):
+        raise ValueError(f"refit-classifier: {run} is a {ck['model_name']!r} run; only MHA-JAM and its variants have "
+                         "a separate mode classifier to refit")
+    dev = resolve_device(device)
+    model.to(dev)
+    from .train import _raster_config
+
+    raster = _raster_config(data, ck["train_config"].get("raster") or {})
+    train_ds = PredictionDataset(data, "train", raster=raster)
+    check_same_data(ck["data"], data_identity(train_ds), data)
+    val_ds = PredictionDataset(data, "val", raster=raster, verify=False)
+    tr = classifier_features(model, train_ds, workers=workers, device=dev, progress=progress, desc="contexts train")
+    va = classifier_features(model, val_ds, workers=workers, device=dev, keep_traj=True, progress=progress,
+                             desc="contexts val")
+    select = ck["train_config"].get("select_metric", "minADE_5")
+    orig = _val_metrics(va["traj"], va["logits"], va["future"])
+    if select not in orig:
+        raise ValueError(f"refit-classifier: the run's select_metric {select!r} is not a validation metric")
+    if not len(tr["z"]) or not len(va["z"]):
+        raise ValueError(f"refit-classifier: {data} has an empty train or val split; nothing to fit or select on")
+    dead = _dead_units(model.prob, va["z"].to(dev))
+
+    torch.manual_seed(seed)
+    head = copy.deepcopy(model.prob).to(dev).float()
+    for m in head.modules():
+        if isinstance(m, torch.nn.Linear):
+            m.reset_parameters()
+    opt = torch.optim.Adam(head.parameters(), lr=lr)
+    n = len(tr["z"])
+    steps = epochs * math.ceil(n / batch_size)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps)
+    g = torch.Generator().manual_seed(seed)
+    z_tr, best_tr = tr["z"].to(dev), tr["best"].to(dev)
+    z_va, best_va = va["z"].to(dev), va["best"].to(dev)
+    history, kept = [], None
+    n_check = len(z_va)  # the train L_cl each epoch is taken on as many train instances as val has
+    _, cl_tr0 = _scores(model.prob.float(), z_tr[:n_check], best_tr[:n_check])
+    _, cl_va0 = _scores(model.prob.float(), z_va, best_va)
+    bar = tqdm(range(1, epochs + 1), desc="refit classifier", unit="epoch", disable=not progress, dynamic_ncols=True)
+    for ep in bar:
+        head.train()
+        perm = torch.randperm(n, generator=g).to(dev)
+        for i in range(0, n, batch_size):
+            idx = perm[i:i + batch_size]
+            loss = F.cross_entropy(head(z_tr[idx]), best_tr[idx])
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            sched.step()
+        head.eval()
+        lg_va, cl_va = _scores(head, z_va, best_va)
+        _, cl_tr = _scores(head, z_tr[:n_check], best_tr[:n_check])
+        rec = {"epoch": ep, "train_cl": cl_tr, "val_cl": cl_va} | _val_metrics(va["traj"], lg_va, va["future"])
+        history.append(rec)
+        if kept is None or rec[select] < kept[0]:
+            kept = (rec[select], ep, copy.deepcopy(head.state_dict()))
+        bar.set_postfix({select: f"{rec[select]:.4f}", "best": f"{kept[0]:.4f}"})
+
+    state = {k: v.cpu() for k, v in model.state_dict().items()}
+    for k, v in kept[2].items():
+        state[f"prob.{k}"] = v.to(state[f"prob.{k}"].dtype).cpu()
+    summary = {"source": str(run), "source_model": ck["model_name"], "data": str(data), "epochs": epochs, "lr": lr,
+               "batch_size": batch_size, "seed": seed, "select_metric": select, "kept_epoch": kept[1],
+               "train_instances": n, "val_instances": len(z_va), "target": model.config.best_mode,
+               "dead_units_before": dead, "dead_units_after": _dead_units_of(head, kept[2], z_va),
+               "hidden_units": int(model.config.hidden),
+               "val_before": {"train_cl": cl_tr0, "val_cl": cl_va0} | orig,
+               "val_after": {k: v for k, v in history[kept[1] - 1].items() if k != "epoch"}}
+    new_ck = {k: v for k, v in ck.items() if k not in ("model_state", "optimizer_state")}
+    new_ck |= {"model_state": state, "optimizer_state": {},
+               "state": {**ck["state"], "refit": {k: summary[k] for k in ("source", "epochs", "lr", "batch_size",
+                                                                          "seed", "kept_epoch", "select_metric")}}}
+    run_cfg = json.loads((run / "config.json").read_text()) if (run / "config.json").is_file() else {
+        k: ck[k] for k in ("model_name", "model_config", "train_config", "data", "device", "world_size", "versions")
+        if k in ck}
+    run_cfg["refit_classifier"] = {k: summary[k] for k in ("source", "epochs", "lr", "batch_size", "seed",
+                                                           "kept_epoch", "select_metric")}
+    _write_run(out, new_ck, run_cfg, history, summary)
+    return summary
+
+
+def _dead_units(prob: torch.nn.Sequential, z: torch.Tensor) -> int:
+    """Hidden units of the classifier's first layer that are never positive over ``z``."""
+    with torch.no_grad():
+        pre = torch.cat([prob[0](z[i:i + 4096]) for i in range(0, len(z), 4096)])
+    return int((pre.amax(0) <= 0).sum()) if len(z) else 0
+
+
+def _dead_units_of(head: torch.nn.Sequential, state: dict, z: torch.Tensor) -> int:
+    h = copy.deepcopy(head)
+    h.load_state_dict(state)
+    return _dead_units(h, z)
+
+
+def _write_run(out: Path, ck: dict, run_cfg: dict, history: list[dict], summary: dict) -> None:
+    """The whole run folder under a temporary sibling name, then renamed into place: an interrupted
+    refit leaves no partial run behind."""
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.parent / f".{out.name}.refit-tmp"
+    shutil.rmtree(tmp, ignore_errors=True)
+    try:
+        tmp.mkdir()
+        save_checkpoint(ck, tmp / "best.pt")
+        (tmp / "config.json").write_text(json.dumps(run_cfg, indent=2) + "\n")
+        (tmp / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in history))
+        (tmp / "refit.json").write_text(json.dumps(summary, indent=1) + "\n")
+        if out.exists():
+            out.rmdir()  # checked empty above
+        os.replace(tmp, out)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def markdown(summary: dict) -> str:
+    """A short before/after table of the refit's ``val`` metrics."""
+    keys = [k for k in ("minADE_1", "minADE_5", "minADE_10", "minFDE_1", "minFDE_5", "missrate_5_2",
+                        "missrate_10_2") if k in summary["val_before"]]
+    rows = ["| | " + " | ".join(keys + ["train L_cl", "val L_cl"]) + " |", "|---" * (len(keys) + 3) + "|"]
+    for name in ("before", "after"):
+        v = summary[f"val_{name}"]
+        rows.append(f"| {name} | " + " | ".join(f"{v[k]:.3f}" for k in keys + ["train_cl", "val_cl"]) + " |")
+    return "\n".join(rows) + "\n"

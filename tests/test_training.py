@@ -900,15 +900,22 @@ def test_drop_agents_can_empty_one_route_only(data):
         drop_agents({k: v for k, v in batch.items() if k != "raster"}, tracks=False)
 
 
-def test_refit_classifier_refits_only_the_mode_classifier(data, tmp_path):
+@pytest.fixture(scope="module")
+def mha_run(data, tmp_path_factory):
+    """A tiny one-epoch MHA-JAM run (read only by the tests that use it)."""
+    src = tmp_path_factory.mktemp("refit-src") / "mha"
+    cfg = {"model": {"hidden": 16, "modes": 4, "backbone": {"widths": [8, 8, 16]}}}
+    train(data, "mha-jam", _cfg(epochs=1, **cfg), src, progress=False)
+    return src
+
+
+def test_refit_classifier_refits_only_the_mode_classifier(data, mha_run, tmp_path):
     """jam refit-classifier: a new run whose weights equal the source's except the mode classifier's,
     whose trajectories are the source's, whose kept epoch is the best val minADE_5 of its history,
     and whose recorded val metrics are what jam evaluate measures on val with the written run."""
     from training import refit as R
 
-    cfg = {"model": {"hidden": 16, "modes": 4, "backbone": {"widths": [8, 8, 16]}}}
-    src = tmp_path / "mha"
-    train(data, "mha-jam", _cfg(epochs=1, **cfg), src, progress=False)
+    src = mha_run
     out = tmp_path / "refit"
     assert jam(["refit-classifier", "--run", str(src), "--data", str(data), "--out", str(out), "--epochs", "3",
                 "--workers", "0", "--quiet"]) == 0
@@ -953,12 +960,10 @@ def test_refit_classifier_refits_only_the_mode_classifier(data, tmp_path):
     assert not (tmp_path / "bad").exists()
 
 
-def test_refit_classifier_leaves_no_partial_run(data, tmp_path, monkeypatch):
+def test_refit_classifier_leaves_no_partial_run(data, mha_run, tmp_path, monkeypatch):
     from training import refit as R
 
-    cfg = {"model": {"hidden": 16, "modes": 4, "backbone": {"widths": [8, 8, 16]}}}
-    src = tmp_path / "mha"
-    train(data, "mha-jam", _cfg(epochs=1, **cfg), src, progress=False)
+    src = mha_run
     out = tmp_path / "refit"
     out.mkdir()  # an empty folder may be the target
 

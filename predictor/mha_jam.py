@@ -72,6 +72,7 @@ softmax and the loss are float32 either way.
 
 from __future__ import annotations
 
+import copy
 import math
 import statistics
 import time
@@ -734,6 +735,20 @@ class MHAJAM(nn.Module):
                                 scale=c.output_scale_m).view(B, L, c.future_steps, 5)
         out.update({"traj": gauss[..., :2], "logits": logits, "probs": probs, "gauss": gauss, "attention": alpha})
         return out
+
+    # the mode classifier, for jam refit-classifier: the two fully connected layers over the z_l
+    def mode_classifier(self) -> nn.Module:
+        """A copy of the mode classifier: ``classifier_input`` -> logits."""
+        return copy.deepcopy(self.prob)
+
+    def set_mode_classifier(self, head: nn.Module) -> None:
+        """Load a module of :meth:`mode_classifier`'s shape as the mode classifier."""
+        self.prob.load_state_dict(head.state_dict())
+
+    def classifier_targets(self, out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        """l*, the mode L_cl targets, chosen as the loss chooses it (:attr:`MHAJAMConfig.best_mode`)."""
+        return best_mode_losses(out["gauss"].float(), out["logits"].float(), batch["future"],
+                                select=self.config.best_mode)[2]
 
     def loss(self, out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         """``{"loss", "regression" (L_reg), "classification" (L_cl), "offroad" (L_or)}``. L_or is the

@@ -71,10 +71,14 @@ class _RasterHead(nn.Module):
         self.fc = nn.Sequential(nn.Linear(self.backbone.out_channels + 3, config.hidden), nn.ReLU(inplace=True),
                                 nn.Linear(config.hidden, n_out))
 
-    def features(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+    def hidden(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        """The head's hidden features [B, hidden] (after its ReLU), of which every output is linear."""
         f = self.backbone(batch["raster"]).mean((2, 3))
         state = batch["history"][:, -1, 2:5].float()  # speed, acceleration, yaw rate
-        return self.fc(torch.cat((f, state), 1))
+        return self.fc[1](self.fc[0](torch.cat((f, state), 1)))
+
+    def features(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        return self.fc[2](self.hidden(batch))
 
     def _check_future(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
         gt = batch["future"]
@@ -109,16 +113,42 @@ class MTP(_RasterHead):
         config = config or MTPConfig()
         super().__init__(config, config.modes * (config.future_steps * 2 + 1))
 
-    def forward(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    def forward(self, batch: dict[str, torch.Tensor], classifier_input: bool = False) -> dict[str, torch.Tensor]:
+        """``classifier_input``: also return the hidden features [B, hidden] the mode logits are a
+        linear function of (``jam refit-classifier``)."""
         c = self.config
-        y = self.features(batch)
+        h = self.hidden(batch)
+        y = self.fc[2](h)
         logits = y[:, : c.modes]
         traj = y[:, c.modes:].reshape(-1, c.modes, c.future_steps, 2)
-        return {"traj": traj, "logits": logits, "probs": logits.softmax(-1)}
+        out = {"traj": traj, "logits": logits, "probs": logits.softmax(-1)}
+        if classifier_input:
+            out["classifier_input"] = h
+        return out
+
+    # the mode classifier, for jam refit-classifier: the logit rows of the last layer over ``h``
+    def mode_classifier(self) -> nn.Module:
+        """A copy of the mode classifier as its own module: ``classifier_input`` -> logits."""
+        last = self.fc[2]
+        head = nn.Linear(last.in_features, self.config.modes).to(last.weight.device, last.weight.dtype)
+        with torch.no_grad():
+            head.weight.copy_(last.weight[: self.config.modes])
+            head.bias.copy_(last.bias[: self.config.modes])
+        return head
+
+    def set_mode_classifier(self, head: nn.Module) -> None:
+        """Write a module of :meth:`mode_classifier`'s shape back as the mode logits' rows."""
+        with torch.no_grad():
+            self.fc[2].weight[: self.config.modes].copy_(head.weight)
+            self.fc[2].bias[: self.config.modes].copy_(head.bias)
+
+    def classifier_targets(self, out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        """The mode the classification loss targets: the one of least average displacement."""
+        return _ade(out["traj"].detach(), self._check_future(batch)).argmin(1)
 
     def loss(self, out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         gt = self._check_future(batch)
-        best = _ade(out["traj"].detach(), gt).argmin(1)
+        best = self.classifier_targets(out, batch)
         chosen = out["traj"][torch.arange(len(best)), best]
         reg = F.smooth_l1_loss(chosen, gt)
         cls = F.cross_entropy(out["logits"], best)

@@ -901,21 +901,29 @@ def test_drop_agents_can_empty_one_route_only(data):
 
 
 @pytest.fixture(scope="module")
-def mha_run(data, tmp_path_factory):
-    """A tiny one-epoch MHA-JAM run (read only by the tests that use it)."""
-    src = tmp_path_factory.mktemp("refit-src") / "mha"
-    cfg = {"model": {"hidden": 16, "modes": 4, "backbone": {"widths": [8, 8, 16]}}}
-    train(data, "mha-jam", _cfg(epochs=1, **cfg), src, progress=False)
-    return src
+def refit_sources(data, tmp_path_factory):
+    """Tiny one-epoch MHA-JAM and MTP runs (read only by the tests that use them)."""
+    root = tmp_path_factory.mktemp("refit-src")
+    train(data, "mha-jam", _cfg(epochs=1, model={"hidden": 16, "modes": 4, "backbone": {"widths": [8, 8, 16]}}),
+          root / "mha-jam", progress=False)
+    train(data, "mtp", _cfg(epochs=1), root / "mtp", progress=False)
+    return root
 
 
-def test_refit_classifier_refits_only_the_mode_classifier(data, mha_run, tmp_path):
-    """jam refit-classifier: a new run whose weights equal the source's except the mode classifier's,
-    whose trajectories are the source's, whose kept epoch is the best val minADE_5 of its history,
-    and whose recorded val metrics are what jam evaluate measures on val with the written run."""
+@pytest.fixture
+def mha_run(refit_sources):
+    return refit_sources / "mha-jam"
+
+
+@pytest.mark.parametrize("name", ["mha-jam", "mtp"])
+def test_refit_classifier_refits_only_the_mode_classifier(data, refit_sources, tmp_path, name):
+    """jam refit-classifier: a new run whose weights equal the source's except the mode classifier's
+    (MHA-JAM's two layers; MTP's logit rows of its last layer), whose trajectories are the source's,
+    whose kept epoch is the best val minADE_5 of its history, and whose recorded val metrics are what
+    jam evaluate measures on val with the written run."""
     from training import refit as R
 
-    src = mha_run
+    src = refit_sources / name
     out = tmp_path / "refit"
     assert jam(["refit-classifier", "--run", str(src), "--data", str(data), "--out", str(out), "--epochs", "3",
                 "--workers", "0", "--quiet"]) == 0
@@ -925,8 +933,12 @@ def test_refit_classifier_refits_only_the_mode_classifier(data, mha_run, tmp_pat
     b, ck = load_run(out)
     sa, sb = a.state_dict(), b.state_dict()
     assert sa.keys() == sb.keys()
+    L = a.config.modes
     for k in sa:
-        assert torch.equal(sa[k], sb[k]) == (not k.startswith("prob.")), k
+        if name == "mtp" and k in ("fc.2.weight", "fc.2.bias"):  # the logit rows change, the trajectory rows not
+            assert not torch.equal(sa[k][:L], sb[k][:L]) and torch.equal(sa[k][L:], sb[k][L:]), k
+        else:
+            assert torch.equal(sa[k], sb[k]) == (not k.startswith("prob.")), k
     assert ck["state"]["refit"]["epochs"] == 3 and json.loads((out / "config.json").read_text())["refit_classifier"]
     from training.dataset import PredictionDataset, collate
 
@@ -935,7 +947,7 @@ def test_refit_classifier_refits_only_the_mode_classifier(data, mha_run, tmp_pat
     with torch.no_grad():
         oa, ob = a(batch, classifier_input=True), b(batch)
     assert torch.equal(oa["traj"], ob["traj"])  # the modes are the same, only their ranking may change
-    assert torch.allclose(a.prob(oa["classifier_input"]), oa["logits"])  # what the classifier reads
+    assert torch.allclose(a.mode_classifier()(oa["classifier_input"]), oa["logits"], atol=1e-6)  # what it reads
     hist = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
     summary = json.loads((out / "refit.json").read_text())
     assert [h["epoch"] for h in hist] == [1, 2, 3]
@@ -953,10 +965,11 @@ def test_refit_classifier_refits_only_the_mode_classifier(data, mha_run, tmp_pat
     for kw, what in (({"epochs": 0}, "--epochs"), ({"lr": -1.0}, "--lr"), ({"batch_size": 0}, "--batch-size")):
         with pytest.raises(ValueError, match=what):
             R.refit_classifier(src, data, tmp_path / "bad", workers=0, progress=False, **kw)
-    mtp = tmp_path / "mtp"
-    train(data, "mtp", _cfg(epochs=1), mtp, progress=False)
-    with pytest.raises(ValueError, match="'mtp' run; only MHA-JAM"):
-        R.refit_classifier(mtp, data, tmp_path / "bad", epochs=1, workers=0, progress=False)
+    if name == "mtp":
+        mp = tmp_path / "multipath"
+        train(data, "multipath", _cfg(epochs=1), mp, progress=False)
+        with pytest.raises(ValueError, match="'multipath' run; only MHA-JAM"):
+            R.refit_classifier(mp, data, tmp_path / "bad", epochs=1, workers=0, progress=False)
     assert not (tmp_path / "bad").exists()
 
 

@@ -377,9 +377,9 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--device", default="cpu")
     v.add_argument("--quiet", action="store_true")
     v.set_defaults(func=_visualize)
-    f = sub.add_parser("refit-classifier", help="fit a trained MHA-JAM's mode classifier again, alone, on the "
-                       "frozen model (the paper's L_cl; the epoch of best val select metric is kept)")
-    f.add_argument("--run", required=True, help="run folder of an MHA-JAM model (or a variant); its best.pt")
+    f = sub.add_parser("refit-classifier", help="fit a trained MHA-JAM's (or MTP's) mode classifier again, alone, "
+                       "on the frozen model (its own L_cl; the epoch of best val select metric is kept)")
+    f.add_argument("--run", required=True, help="run folder of an MHA-JAM model (or a variant) or of MTP; its best.pt")
     f.add_argument("--data", required=True, help="the dataset the run was trained on")
     f.add_argument("--out", required=True, help="new run folder (must not exist or be empty)")
     f.add_argument("--epochs", type=int, default=80)

@@ -1,4 +1,5 @@
-"""``jam refit-classifier``: fit a trained MHA-JAM's mode classifier again, alone, on the frozen model.
+"""``jam refit-classifier``: fit a trained MHA-JAM's (or MTP's) mode classifier again, alone, on the
+frozen model.
 
 The mode probabilities (the paper's two fully connected layers over the concatenated contexts z_l)
 are trained jointly with everything else, against a moving target (l*, the mode of least NLL,
@@ -16,6 +17,11 @@ only which modes rank first changes. Not the paper's procedure (it trains once, 
 refit run records what it did, and its history is in ``metrics.jsonl``: per epoch the ``val``
 metrics, the ``val`` L_cl and the ``train`` L_cl (on the first as many ``train`` instances as
 ``val`` has).
+
+MTP's mode logits are the first L rows of its last linear layer over its hidden features; for an
+MTP run those rows are refitted the same way (cross-entropy on the mode of least average
+displacement, MTP's own target), as a control: the comparison of a refit MHA-JAM with MTP is fair
+only if MTP may have the same stage.
 
 The output is a run folder like ``jam train``'s (``best.pt``, ``config.json``, ``metrics.jsonl``,
 plus ``refit.json``) that ``jam evaluate``, ``jam visualize`` and the RL feature load as any run;
@@ -39,9 +45,7 @@ from typing import Any
 import torch
 import torch.nn.functional as F
 
-from predictor.losses import best_mode_losses
 from predictor.metrics import topk_metrics
-from predictor.mha_jam import MHAJAM
 
 from .checkpoint import check_same_data, data_identity, load_checkpoint, model_from_checkpoint, save_checkpoint
 from .config import VAL_KS
@@ -72,12 +76,10 @@ def classifier_features(model: torch.nn.Module, ds: PredictionDataset, *, batch_
     dl = torch.utils.data.DataLoader(ds, batch_size=batch_size, shuffle=False, num_workers=workers,
                                      collate_fn=collate)
     parts: dict[str, list[torch.Tensor]] = {}
-    select = model.config.best_mode
     for batch in tqdm(dl, desc=desc or "contexts", unit="batch", disable=not progress, dynamic_ncols=True):
         batch = {k: v.to(device) for k, v in batch.items()}
         o = model(batch, classifier_input=True)
-        gauss = o["gauss"].float()
-        best = best_mode_losses(gauss, o["logits"].float(), batch["future"], select=select)[2]
+        best = model.classifier_targets(o, batch)
         got = {"z": o["classifier_input"].float(), "best": best, "logits": o["logits"].float()}
         if keep_traj:
             got |= {"traj": o["traj"].float(), "future": batch["future"].float()}
@@ -102,7 +104,7 @@ def _val_metrics(traj: torch.Tensor, logits: torch.Tensor, future: torch.Tensor)
 def refit_classifier(run: str | os.PathLike, data: str | os.PathLike, out: str | os.PathLike, *, epochs: int = 80,
                      lr: float = 1e-3, batch_size: int = 256, seed: int = 0, device: str = "cpu", workers: int = 2,
                      progress: bool = True) -> dict[str, Any]:
-    """Refit the mode classifier of the MHA-JAM run ``run`` (its ``best.pt``) on the dataset it was
+    """Refit the mode classifier of the MHA-JAM or MTP run ``run`` (its ``best.pt``) on the dataset it was
     trained on (``data``: checked by its fingerprint) and write the refit run to ``out``; returns
     the summary written to ``out/refit.json``."""
     from tqdm import tqdm
@@ -115,9 +117,9 @@ def refit_classifier(run: str | os.PathLike, data: str | os.PathLike, out: str |
         raise ValueError(f"refit-classifier: --out {out} exists and is not an empty folder; choose another --out")
     ck = load_checkpoint(run / "best.pt")
     model = model_from_checkpoint(ck)
-    if not isinstance(model, MHAJAM):
-        raise ValueError(f"refit-classifier: {run} is a {ck['model_name']!r} run; only MHA-JAM and its variants have "
-                         "a separate mode classifier to refit")
+    if not all(hasattr(model, a) for a in ("mode_classifier", "set_mode_classifier", "classifier_targets")):
+        raise ValueError(f"refit-classifier: {run} is a {ck['model_name']!r} run; only MHA-JAM (and its variants) "
+                         "and MTP have a mode classifier to refit")
     dev = resolve_device(device)
     model.to(dev)
     from .train import _raster_config
@@ -135,10 +137,10 @@ def refit_classifier(run: str | os.PathLike, data: str | os.PathLike, out: str |
         raise ValueError(f"refit-classifier: the run's select_metric {select!r} is not a validation metric")
     if not len(tr["z"]) or not len(va["z"]):
         raise ValueError(f"refit-classifier: {data} has an empty train or val split; nothing to fit or select on")
-    dead = _dead_units(model.prob, va["z"].to(dev))
+    dead = _dead_units(model.mode_classifier(), va["z"].to(dev))
 
     torch.manual_seed(seed)
-    head = copy.deepcopy(model.prob).to(dev).float()
+    head = model.mode_classifier().to(dev).float()
     for m in head.modules():
         if isinstance(m, torch.nn.Linear):
             m.reset_parameters()
@@ -151,8 +153,9 @@ def refit_classifier(run: str | os.PathLike, data: str | os.PathLike, out: str |
     z_va, best_va = va["z"].to(dev), va["best"].to(dev)
     history, kept = [], None
     n_check = len(z_va)  # the train L_cl each epoch is taken on as many train instances as val has
-    _, cl_tr0 = _scores(model.prob.float(), z_tr[:n_check], best_tr[:n_check])
-    _, cl_va0 = _scores(model.prob.float(), z_va, best_va)
+    original = model.mode_classifier().float()
+    _, cl_tr0 = _scores(original, z_tr[:n_check], best_tr[:n_check])
+    _, cl_va0 = _scores(original, z_va, best_va)
     bar = tqdm(range(1, epochs + 1), desc="refit classifier", unit="epoch", disable=not progress, dynamic_ncols=True)
     for ep in bar:
         head.train()
@@ -173,13 +176,13 @@ def refit_classifier(run: str | os.PathLike, data: str | os.PathLike, out: str |
             kept = (rec[select], ep, copy.deepcopy(head.state_dict()))
         bar.set_postfix({select: f"{rec[select]:.4f}", "best": f"{kept[0]:.4f}"})
 
+    head.load_state_dict(kept[2])
+    model.set_mode_classifier(head)
     state = {k: v.cpu() for k, v in model.state_dict().items()}
-    for k, v in kept[2].items():
-        state[f"prob.{k}"] = v.to(state[f"prob.{k}"].dtype).cpu()
     summary = {"source": str(run), "source_model": ck["model_name"], "data": str(data), "epochs": epochs, "lr": lr,
                "batch_size": batch_size, "seed": seed, "select_metric": select, "kept_epoch": kept[1],
-               "train_instances": n, "val_instances": len(z_va), "target": model.config.best_mode,
-               "dead_units_before": dead, "dead_units_after": _dead_units_of(head, kept[2], z_va),
+               "train_instances": n, "val_instances": len(z_va), "target": getattr(model.config, "best_mode", "ade"),
+               "dead_units_before": dead, "dead_units_after": _dead_units(head, z_va),
                "hidden_units": int(model.config.hidden),
                "val_before": {"train_cl": cl_tr0, "val_cl": cl_va0} | orig,
                "val_after": {k: v for k, v in history[kept[1] - 1].items() if k != "epoch"}}
@@ -196,17 +199,15 @@ def refit_classifier(run: str | os.PathLike, data: str | os.PathLike, out: str |
     return summary
 
 
-def _dead_units(prob: torch.nn.Sequential, z: torch.Tensor) -> int:
-    """Hidden units of the classifier's first layer that are never positive over ``z``."""
+def _dead_units(head: torch.nn.Module, z: torch.Tensor) -> int:
+    """Units never positive over ``z``: of the head's first ReLU (MHA-JAM's classifier), or, for a
+    head without one (MTP's logit rows), of its input, the hidden features after MTP's ReLU."""
+    seq = isinstance(head, torch.nn.Sequential)
+    relu = [i for i, m in enumerate(head) if isinstance(m, torch.nn.ReLU)] if seq else []
+    part = head[:relu[0]] if relu else torch.nn.Identity()
     with torch.no_grad():
-        pre = torch.cat([prob[0](z[i:i + 4096]) for i in range(0, len(z), 4096)])
+        pre = torch.cat([part(z[i:i + 4096]) for i in range(0, len(z), 4096)])
     return int((pre.amax(0) <= 0).sum()) if len(z) else 0
-
-
-def _dead_units_of(head: torch.nn.Sequential, state: dict, z: torch.Tensor) -> int:
-    h = copy.deepcopy(head)
-    h.load_state_dict(state)
-    return _dead_units(h, z)
 
 
 def _write_run(out: Path, ck: dict, run_cfg: dict, history: list[dict], summary: dict) -> None:

@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
 # Reproduce results/nuscenes: MHA-JAM and the paper's baselines on the nuscenes preset (32,186 / 8,560 / 9,041
 # instances), Table I on test and on test_unseen (layouts never seen in training).
-# About 9 hours on 2 idle CPU cores (each MHA-JAM ~1 hour, ~45 min with the mlp decoder; the 12-epoch pair ~1.5 hours, the
-# 20-epoch default MHA-JAM ~1 hour, MHA-JAM (off-road) ~1.3 hours, MTP ~25 min: it stops early);
+# About 11 hours on 2 idle CPU cores (each MHA-JAM ~1 hour, ~45 min with the mlp decoder; the 12-epoch pair ~1.5 hours, the
+# 20-epoch default MHA-JAM ~1 hour, MHA-JAM (off-road) ~1.3 hours, MTP ~25 min: it stops early; the two scaled 20-epoch
+# runs ~1 hour each, their classifier refits a few minutes each);
 # pass a device to use a GPU: bash scripts/baselines.sh cuda
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -40,6 +41,17 @@ for m in mha-jam mha-jam-offroad mtp; do
     .venv/bin/jam train --data "$DATA" --model "$m" --out "$RUNS/$m-default" --device "$DEVICE"
   fi
 done
+# the default config with the encoder's states scaled (results/nuscenes/default20-scaled, refit/offroad), and each
+# run's mode classifier refit on the frozen model (results/nuscenes/refit)
+for m in mha-jam mha-jam-offroad; do
+  if [ ! -f "$RUNS/$m-scaled/best.pt" ]; then
+    .venv/bin/jam train --data "$DATA" --model "$m" --set 'model.state_scale=[10,10,5,1,0.2]' \
+      --out "$RUNS/$m-scaled" --device "$DEVICE"
+  fi
+  if [ ! -f "$RUNS/$m-scaled-refit/best.pt" ]; then
+    .venv/bin/jam refit-classifier --run "$RUNS/$m-scaled" --data "$DATA" --out "$RUNS/$m-scaled-refit" --device "$DEVICE"
+  fi
+done
 MODELS=cv,oracle,mha-jam,mha-jam-offroad,mha-jam-mlp,mha-jam-offroad-mlp,mtp,multipath,covernet
 .venv/bin/jam evaluate --data "$DATA" --split test --models "$MODELS" \
   --runs "$RUNS" --device "$DEVICE" --out "$OUT"
@@ -54,6 +66,9 @@ eval_both "$OUT/epochs12" "cv,$RUNS/mha-jam-offroad-mlp-12,$RUNS/mtp-12"
 eval_both "$OUT/default20" "cv,$RUNS/mha-jam-default,$RUNS/mha-jam-offroad-mlp-12,$RUNS/mtp-12"
 eval_both "$OUT/default20/offroad" "cv,$RUNS/mha-jam-offroad-default"
 eval_both "$OUT/default20/mtp" "cv,$RUNS/mtp-default"
+eval_both "$OUT/default20-scaled" "cv,$RUNS/mha-jam-scaled"
+eval_both "$OUT/refit" "cv,$RUNS/mha-jam-scaled-refit"
+eval_both "$OUT/refit/offroad" "cv,$RUNS/mha-jam-offroad-scaled,$RUNS/mha-jam-offroad-scaled-refit"
 cp "$RUNS/mha-jam-default/metrics.jsonl" "$OUT/default20/train_mha-jam.jsonl"
 cp "$RUNS/mha-jam-offroad-default/metrics.jsonl" "$OUT/default20/train_mha-jam-offroad.jsonl"
 cp "$RUNS/mtp-default/metrics.jsonl" "$OUT/default20/train_mtp.jsonl"

@@ -934,8 +934,11 @@ def test_refit_classifier_refits_only_the_mode_classifier(data, refit_sources, t
     sa, sb = a.state_dict(), b.state_dict()
     assert sa.keys() == sb.keys()
     L = a.config.modes
+    kept0 = json.loads((out / "refit.json").read_text())["kept_epoch"] == 0
     for k in sa:
-        if name == "mtp" and k in ("fc.2.weight", "fc.2.bias"):  # the logit rows change, the trajectory rows not
+        if kept0:
+            assert torch.equal(sa[k], sb[k]), k
+        elif name == "mtp" and k in ("fc.2.weight", "fc.2.bias"):  # the logit rows change, the trajectory rows not
             assert not torch.equal(sa[k][:L], sb[k][:L]) and torch.equal(sa[k][L:], sb[k][L:]), k
         else:
             assert torch.equal(sa[k], sb[k]) == (not k.startswith("prob.")), k
@@ -951,7 +954,11 @@ def test_refit_classifier_refits_only_the_mode_classifier(data, refit_sources, t
     hist = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
     summary = json.loads((out / "refit.json").read_text())
     assert [h["epoch"] for h in hist] == [1, 2, 3]
-    assert summary["kept_epoch"] == min(hist, key=lambda h: h["minADE_5"])["epoch"]
+    # the trained head is epoch 0's candidate: the kept epoch is the best of it and the refit's epochs
+    cands = [(summary["val_before"]["minADE_5"], 0)] + [(h["minADE_5"], h["epoch"]) for h in hist]
+    assert summary["kept_epoch"] == min(cands)[1]
+    if summary["kept_epoch"] == 0:
+        assert summary["val_after"] == summary["val_before"]
     rep = evaluate(data, [str(out)], tmp_path / "ev", split="val", workers=0, progress=False)
     (got,) = rep["curves"].values()
     assert abs(got["minADE_5"] - summary["val_after"]["minADE_5"]) < 1e-5
@@ -989,3 +996,23 @@ def test_refit_classifier_leaves_no_partial_run(data, mha_run, tmp_path, monkeyp
         R.refit_classifier(src, data, out, epochs=1, workers=0, progress=False)
     assert out.is_dir() and not any(out.iterdir())
     assert not list(tmp_path.glob(".*refit-tmp"))
+
+
+def test_refit_classifier_keeps_the_trained_head_when_no_epoch_beats_it(data, mha_run, tmp_path, monkeypatch):
+    from training import refit as R
+
+    real, calls = R._val_metrics, []
+
+    def trained_head_best(*a):
+        calls.append(1)
+        m = real(*a)
+        return m | {"minADE_5": 0.0 if len(calls) == 1 else 1.0}  # the first call scores the trained head
+
+    monkeypatch.setattr(R, "_val_metrics", trained_head_best)
+    out = tmp_path / "refit"
+    summary = R.refit_classifier(mha_run, data, out, epochs=2, workers=0, progress=False)
+    assert summary["kept_epoch"] == 0 and summary["val_after"] == summary["val_before"] and len(calls) == 3
+    a, _ = load_run(mha_run)
+    b, _ = load_run(out)
+    for k, v in a.state_dict().items():
+        assert torch.equal(v, b.state_dict()[k]), k

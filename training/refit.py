@@ -12,7 +12,8 @@ This refits that head with the paper's own L_cl (cross-entropy on l*, chosen as 
 trained, ``MHAJAMConfig.best_mode``), with every other weight frozen: the contexts z and the
 targets l* of the run's ``train`` split are computed once in eval mode, a freshly initialised head
 is trained on them with Adam and a cosine schedule, and the epoch with the best ``val`` select
-metric of the run's training config (minADE_5 by default) is kept. The trajectories are untouched:
+metric of the run's training config (minADE_5 by default) is kept; the trained head counts as
+epoch 0, so a refit that never beats it keeps it (``kept_epoch`` 0). The trajectories are untouched:
 only which modes rank first changes. Not the paper's procedure (it trains once, jointly); the
 refit run records what it did, and its history is in ``metrics.jsonl``: per epoch the ``val``
 metrics, the ``val`` L_cl and the ``train`` L_cl (on the first as many ``train`` instances as
@@ -151,11 +152,13 @@ def refit_classifier(run: str | os.PathLike, data: str | os.PathLike, out: str |
     g = torch.Generator().manual_seed(seed)
     z_tr, best_tr = tr["z"].to(dev), tr["best"].to(dev)
     z_va, best_va = va["z"].to(dev), va["best"].to(dev)
-    history, kept = [], None
     n_check = len(z_va)  # the train L_cl each epoch is taken on as many train instances as val has
     original = model.mode_classifier().float()
     _, cl_tr0 = _scores(original, z_tr[:n_check], best_tr[:n_check])
     _, cl_va0 = _scores(original, z_va, best_va)
+    before = {"train_cl": cl_tr0, "val_cl": cl_va0} | orig
+    # the trained head is the candidate of epoch 0: a refit that never beats it on val keeps it
+    history, kept = [], (orig[select], 0, copy.deepcopy(original.state_dict()))
     bar = tqdm(range(1, epochs + 1), desc="refit classifier", unit="epoch", disable=not progress, dynamic_ncols=True)
     for ep in bar:
         head.train()
@@ -172,7 +175,7 @@ def refit_classifier(run: str | os.PathLike, data: str | os.PathLike, out: str |
         _, cl_tr = _scores(head, z_tr[:n_check], best_tr[:n_check])
         rec = {"epoch": ep, "train_cl": cl_tr, "val_cl": cl_va} | _val_metrics(va["traj"], lg_va, va["future"])
         history.append(rec)
-        if kept is None or rec[select] < kept[0]:
+        if rec[select] < kept[0]:
             kept = (rec[select], ep, copy.deepcopy(head.state_dict()))
         bar.set_postfix({select: f"{rec[select]:.4f}", "best": f"{kept[0]:.4f}"})
 
@@ -184,8 +187,8 @@ def refit_classifier(run: str | os.PathLike, data: str | os.PathLike, out: str |
                "train_instances": n, "val_instances": len(z_va), "target": getattr(model.config, "best_mode", "ade"),
                "dead_units_before": dead, "dead_units_after": _dead_units(head, z_va),
                "hidden_units": int(model.config.hidden),
-               "val_before": {"train_cl": cl_tr0, "val_cl": cl_va0} | orig,
-               "val_after": {k: v for k, v in history[kept[1] - 1].items() if k != "epoch"}}
+               "val_before": before,
+               "val_after": before if kept[1] == 0 else {k: v for k, v in history[kept[1] - 1].items() if k != "epoch"}}
     new_ck = {k: v for k, v in ck.items() if k not in ("model_state", "optimizer_state")}
     new_ck |= {"model_state": state, "optimizer_state": {},
                "state": {**ck["state"], "refit": {k: summary[k] for k in ("source", "epochs", "lr", "batch_size",

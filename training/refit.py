@@ -49,7 +49,7 @@ import torch.nn.functional as F
 from predictor.metrics import topk_metrics
 
 from .checkpoint import check_same_data, data_identity, load_checkpoint, model_from_checkpoint, save_checkpoint
-from .config import VAL_KS
+from .config import VAL_KS, metric_names
 from .dataset import PredictionDataset, collate
 from .distributed import resolve_device
 
@@ -93,8 +93,8 @@ def _scores(head: torch.nn.Module, z: torch.Tensor, best: torch.Tensor,
             chunk: int = 4096) -> tuple[torch.Tensor, float]:
     """The head's logits over ``z`` (in chunks) and its mean cross-entropy against ``best``."""
     with torch.no_grad():
-        lg = torch.cat([head(z[i:i + chunk]) for i in range(0, len(z), chunk)]) if len(z) else z.new_zeros(0)
-    return lg, float(F.cross_entropy(lg, best)) if len(z) else float("nan")
+        lg = torch.cat([head(z[i:i + chunk]) for i in range(0, len(z), chunk)])
+    return lg, float(F.cross_entropy(lg, best))
 
 
 def _val_metrics(traj: torch.Tensor, logits: torch.Tensor, future: torch.Tensor) -> dict[str, float]:
@@ -121,6 +121,10 @@ def refit_classifier(run: str | os.PathLike, data: str | os.PathLike, out: str |
     if not all(hasattr(model, a) for a in ("mode_classifier", "set_mode_classifier", "classifier_targets")):
         raise ValueError(f"refit-classifier: {run} is a {ck['model_name']!r} run; only MHA-JAM (and its variants) "
                          "and MTP have a mode classifier to refit")
+    select = ck["train_config"].get("select_metric", "minADE_5")
+    if select not in metric_names():  # before the passes over the data: val_loss has no refit analogue
+        raise ValueError(f"refit-classifier: the run's select_metric {select!r} is not one of "
+                         f"{', '.join(metric_names())}")
     dev = resolve_device(device)
     model.to(dev)
     from .train import _raster_config
@@ -132,12 +136,9 @@ def refit_classifier(run: str | os.PathLike, data: str | os.PathLike, out: str |
     tr = classifier_features(model, train_ds, workers=workers, device=dev, progress=progress, desc="contexts train")
     va = classifier_features(model, val_ds, workers=workers, device=dev, keep_traj=True, progress=progress,
                              desc="contexts val")
-    select = ck["train_config"].get("select_metric", "minADE_5")
-    orig = _val_metrics(va["traj"], va["logits"], va["future"])
-    if select not in orig:
-        raise ValueError(f"refit-classifier: the run's select_metric {select!r} is not a validation metric")
     if not len(tr["z"]) or not len(va["z"]):
         raise ValueError(f"refit-classifier: {data} has an empty train or val split; nothing to fit or select on")
+    orig = _val_metrics(va["traj"], va["logits"], va["future"])
     dead = _dead_units(model.mode_classifier(), va["z"].to(dev))
 
     torch.manual_seed(seed)

@@ -53,7 +53,8 @@ cells, L modes, F future steps):
    ``decoder="mlp"`` (not the paper's) replaces it with one shared two-layer perceptron from z_l to
    all steps' parameters at once (see :attr:`MHAJAMConfig.decoder` for why).
 6. **Mode probabilities**: the L contexts z_l concatenated -> FC (``hidden``) -> ReLU -> FC (L) ->
-   softmax.
+   softmax (``classifier_norm="batch"``, not the paper's: a batch normalisation without affine
+   parameters first; see :attr:`MHAJAMConfig.classifier_norm`).
 
 Output: ``{"traj": [B, L, F, 2], "logits": [B, L], "probs": [B, L], "gauss": [B, L, F, 5],
 "attention": [B, L, M, N]}`` (MHA-SAM: ``attention`` is the map attention, ``attention_agents`` the
@@ -96,6 +97,7 @@ __all__ = ["counted_neighbours", "MHAJAMConfig", "MHAAConfig", "MHAMConfig", "MH
 
 _CONTEXTS = ("joint", "agents", "map", "separate")
 _DECODERS = ("lstm", "mlp")
+_CLASSIFIER_NORMS = ("none", "batch")
 _MAP_LAYERS = ("all", "scene")
 #: the raster's static scene channels come first (``envs.raster.CHANNELS``: drivable, lane
 #: direction, crosswalk, sidewalk, vehicle and pedestrian signals; then target, vehicles,
@@ -143,6 +145,22 @@ class MHAJAMConfig(ConfigBase):
     """Decoder LSTM units (paper: 128), or the width of the ``mlp`` decoder's hidden layer."""
     hidden: int = 256
     """Width of the first of the two fully connected layers of the mode probabilities."""
+    classifier_norm: str = "none"
+    """``none``: the paper's mode classifier, two fully connected layers over the concatenated z_l.
+    ``batch``: a batch normalisation without learnt scale or shift (``nn.BatchNorm1d(affine=False)``;
+    batch statistics in training, running ones in evaluation) standardises each of the L zdim inputs
+    first. Not the paper's. Why: jointly trained, the classifier's ReLU units die (198 of 256 never
+    active on ``val`` after the 20 epochs of ``results/nuscenes/default20-scaled``), and most of them
+    die in the first tens of steps (in 800-step runs of the scaled default config, dead units of
+    256 on 1,070 ``val`` instances: 38 at initialisation, 121 after 25 steps, 193 after 800). The
+    input z varies little across samples next to how much its common part moves while the
+    encoder and the attention learn, so a unit whose pre-activation drifts negative for every
+    sample gets no gradient again. A slower first layer (Adam lr x1/16) left 141 dead at step 800,
+    a LayerNorm 233, a LeakyReLU 190; with ``batch``, none is dead from step 50 on and the ``val``
+    L_cl at step 800 is 2.08 against 2.52 (``scripts/classifier_units.py``). Trained 20 epochs
+    (states scaled), no unit is dead at the end, the best ``val`` minADE_5 is 0.938 against 1.018
+    with the paper's classifier, and the run is the best learned model on 9 of the 11 ``test``
+    metrics and 10 of 11 on ``test_unseen`` without any refit (``results/nuscenes/classifier-norm``)."""
     future_steps: int = 12
     """Future positions per mode (6 s at 2 Hz)."""
     grid: tuple[int, int] = (28, 28)
@@ -261,6 +279,8 @@ class MHAJAMConfig(ConfigBase):
             if not ok:
                 _fail(cn, n, f"must be two positive integers, got {v!r}")
             object.__setattr__(self, n, (int(v[0]), int(v[1])))
+        if self.classifier_norm not in _CLASSIFIER_NORMS:
+            _fail(cn, "classifier_norm", f"{self.classifier_norm!r} is not one of {', '.join(_CLASSIFIER_NORMS)}")
         if self.decoder not in _DECODERS:
             _fail(cn, "decoder", f"{self.decoder!r} is not one of {', '.join(_DECODERS)}")
         if self.best_mode not in BEST_MODES:
@@ -552,6 +572,21 @@ class _Encoder(nn.Module):
         return torch.where((n > 0)[:, None], h, torch.zeros_like(h))
 
 
+class _Standardize(nn.BatchNorm1d):
+    """Batch normalisation of [B, C] without learnt scale or shift (:attr:`MHAJAMConfig.classifier_norm`),
+    whose training-mode forward falls back to the running statistics (without updating them) for a
+    batch of one sample, which has no batch variance: ``nn.BatchNorm1d`` raises there, and an
+    epoch's last batch, or the RL feature's single vehicle, can be one sample."""
+
+    def __init__(self, channels: int):
+        super().__init__(channels, affine=False)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if self.training and x.shape[0] == 1:
+            return F.batch_norm(x, self.running_mean, self.running_var, None, None, False, 0.0, self.eps)
+        return super().forward(x)
+
+
 class _Decoder(nn.Module):
     """LSTM over F steps with the context z as its input at every step. The weights are an
     ``nn.LSTM``'s (its state-dict keys); on the CPU in fp32, from :attr:`CONST_MIN_ROWS` rows up, it
@@ -623,7 +658,9 @@ class MHAJAM(nn.Module):
         else:
             self.decoder = nn.Sequential(nn.Linear(zdim, c.decoder_hidden), nn.ReLU(inplace=True),
                                          nn.Linear(c.decoder_hidden, c.future_steps * 5))
-        self.prob = nn.Sequential(nn.Linear(L * zdim, c.hidden), nn.ReLU(inplace=True), nn.Linear(c.hidden, L))
+        # classifier_norm "none" keeps the state-dict keys of every earlier checkpoint (prob.0, prob.2)
+        norm = [_Standardize(L * zdim)] if c.classifier_norm == "batch" else []
+        self.prob = nn.Sequential(*norm, nn.Linear(L * zdim, c.hidden), nn.ReLU(inplace=True), nn.Linear(c.hidden, L))
         if c.regression_warmup_steps > 0:  # only then: checkpoints of runs without a warm-up keep their keys
             self.register_buffer("trained_steps", torch.zeros((), dtype=torch.long))
 

@@ -764,3 +764,34 @@ def test_classifier_input_is_what_the_mode_classifier_reads():
         assert "classifier_input" not in m(b)
     assert torch.equal(top["classifier_input"], o["classifier_input"])
     assert o["classifier_input"].shape == (b["history"].shape[0], m.prob[0].in_features)
+
+
+def test_classifier_norm_batch_standardises_the_mode_classifiers_input():
+    """``classifier_norm="batch"``: the classifier reads z standardised per input (batch statistics in
+    training, running ones in evaluation; no learnt scale or shift), a one-sample training batch
+    uses the running statistics without updating them, and ``none`` keeps the paper's two layers
+    and every earlier checkpoint's keys."""
+    with pytest.raises(ValueError, match="classifier_norm"):
+        MHAJAMConfig(classifier_norm="layer")
+    assert [k for k in small().state_dict() if k.startswith("prob.")] == [
+        "prob.0.weight", "prob.0.bias", "prob.2.weight", "prob.2.bias"]
+    m = small(classifier_norm="batch").train()
+    b = batch(B=5)
+    o = m(b, classifier_input=True)
+    z = o["classifier_input"].detach()
+    zs = (z - z.mean(0)) / torch.sqrt(z.var(0, unbiased=False) + m.prob[0].eps)
+    torch.testing.assert_close(o["logits"], m.prob[1:](zs))
+    assert not any(n.startswith("prob.0.") for n, _ in m.named_parameters())  # no affine parameters
+    o["loss"] = m.loss(o, b)["loss"]
+    o["loss"].backward()
+    assert m.prob[1].weight.grad.abs().sum() > 0
+    stats = m.prob[0].running_mean.clone(), m.prob[0].running_var.clone()
+    assert not torch.equal(stats[0], torch.zeros_like(stats[0]))  # the training batch updated them
+    one = {k: v[:1] for k, v in b.items()}
+    o1 = m(one, classifier_input=True)  # training mode, one sample: no batch variance
+    assert torch.equal(m.prob[0].running_mean, stats[0]) and torch.equal(m.prob[0].running_var, stats[1])
+    z1 = o1["classifier_input"].detach()
+    torch.testing.assert_close(o1["logits"], m.prob[1:]((z1 - stats[0]) / torch.sqrt(stats[1] + m.prob[0].eps)))
+    m.eval()  # the evaluation-mode classifier is the same function (the CNN's own batch norms are not)
+    with torch.no_grad():
+        torch.testing.assert_close(m.prob(z1), o1["logits"].detach())

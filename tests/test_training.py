@@ -902,10 +902,13 @@ def test_drop_agents_can_empty_one_route_only(data):
 
 @pytest.fixture(scope="module")
 def refit_sources(data, tmp_path_factory):
-    """Tiny one-epoch MHA-JAM and MTP runs (read only by the tests that use them)."""
+    """Tiny one-epoch MHA-JAM (with and without ``classifier_norm``) and MTP runs (read only by the
+    tests that use them)."""
     root = tmp_path_factory.mktemp("refit-src")
     train(data, "mha-jam", _cfg(epochs=1, model={"hidden": 16, "modes": 4, "backbone": {"widths": [8, 8, 16]}}),
           root / "mha-jam", progress=False)
+    train(data, "mha-jam", _cfg(epochs=1, model={"hidden": 16, "modes": 4, "backbone": {"widths": [8, 8, 16]},
+                                                 "classifier_norm": "batch"}), root / "mha-jam-bn", progress=False)
     train(data, "mtp", _cfg(epochs=1), root / "mtp", progress=False)
     return root
 
@@ -915,7 +918,7 @@ def mha_run(refit_sources):
     return refit_sources / "mha-jam"
 
 
-@pytest.mark.parametrize("name", ["mha-jam", "mtp"])
+@pytest.mark.parametrize("name", ["mha-jam", "mha-jam-bn", "mtp"])
 def test_refit_classifier_refits_only_the_mode_classifier(data, refit_sources, tmp_path, name):
     """jam refit-classifier: a new run whose weights equal the source's except the mode classifier's
     (MHA-JAM's two layers; MTP's logit rows of its last layer), whose trajectories are the source's,
@@ -1016,3 +1019,31 @@ def test_refit_classifier_keeps_the_trained_head_when_no_epoch_beats_it(data, mh
     b, _ = load_run(out)
     for k, v in a.state_dict().items():
         assert torch.equal(v, b.state_dict()[k]), k
+
+
+def test_classifier_units_probe_counts_dead_units_per_variant(data, tmp_path):
+    """scripts/classifier_units.py: a record at step 0 and at the last step for each variant, dead
+    units within the classifier's width, the variants built as documented, bad input named."""
+    import importlib.util
+    import math
+
+    spec = importlib.util.spec_from_file_location("classifier_units", ROOT / "scripts" / "classifier_units.py")
+    cu = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(cu)
+    out = tmp_path / "units.json"
+    assert cu.main(["--data", str(data), "--out", str(out), "--steps", "2", "--val-every", "4", "--workers", "0"]) == 0
+    res = json.loads(out.read_text())
+    assert list(res["runs"]) == list(cu.VARIANTS) and res["val_instances"] == 8
+    for v, recs in res["runs"].items():
+        assert [r["step"] for r in recs] == [0, 2], v
+        assert all(0 <= r["dead"] <= 256 and math.isfinite(r["val_cl"]) for r in recs), v
+    # the same start for the paper's head: step 0 is the initialisation, which the variants share
+    for v in ("first-layer-lr", "leaky"):
+        a, b = res["runs"]["paper"][0], res["runs"][v][0]
+        assert a["dead"] == b["dead"] and a["val_cl"] == pytest.approx(b["val_cl"], rel=1e-4), v
+    model, opt, _ = cu.build("first-layer-lr", 0)
+    assert [g["scale"] for g in opt.param_groups] == [1.0, cu.FIRST_LAYER_LR]
+    assert {id(p) for p in opt.param_groups[1]["params"]} == {id(p) for p in model.prob[0].parameters()}
+    assert cu.build("batch", 0)[0].config.classifier_norm == "batch"
+    with pytest.raises(SystemExit, match="unknown variant 'relu6'"):
+        cu.main(["--data", str(data), "--out", str(out), "--variants", "paper,relu6"])

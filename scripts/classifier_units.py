@@ -39,6 +39,7 @@ from training.config import TrainConfig  # noqa: E402
 from training.datagen import _atomic_write_bytes  # noqa: E402
 from training.dataset import PredictionDataset, collate  # noqa: E402
 from training.malloc import tune_malloc  # noqa: E402
+from training.refit import _dead_units, _scores, _val_metrics  # noqa: E402
 from training.train import _lr_factor, _to, make_optimizer  # noqa: E402
 
 VARIANTS = ("paper", "batch", "first-layer-lr", "layernorm", "leaky")
@@ -75,32 +76,21 @@ def build(variant: str, seed: int) -> tuple[torch.nn.Module, torch.optim.Optimiz
     return model, opt, cfg
 
 
-def _first_layer(head: torch.nn.Sequential, z: torch.Tensor) -> torch.Tensor:
-    """The pre-activations of the head's first hidden layer (after any normalisation)."""
-    for m in head:
-        z = m(z)
-        if isinstance(m, torch.nn.Linear):
-            return z
-    raise ValueError("the head has no linear layer")
-
-
 @torch.no_grad()
 def probe(model: torch.nn.Module, batches: list[dict]) -> dict:
+    """Dead units, L_cl and minADE_5 over ``batches``, scored as ``jam refit-classifier`` scores a
+    head (``training.refit``)."""
     was = model.training
     model.eval()
-    alive, ce, n, ade = None, 0.0, 0, []
-    for b in batches:
-        o = model(b, classifier_input=True)
-        a = (_first_layer(model.prob, o["classifier_input"]) > 0).any(0)
-        alive = a if alive is None else alive | a
-        t = model.classifier_targets(o, b)
-        ce += float(torch.nn.functional.cross_entropy(o["logits"], t, reduction="sum"))
-        n += len(t)
-        top = o["logits"].topk(5, -1).indices
-        tr = o["traj"].gather(1, top[..., None, None].expand(-1, -1, *o["traj"].shape[2:]))
-        ade.append((tr - b["future"][:, None]).norm(dim=-1).mean(-1).min(1).values)
+    outs = [(model(b, classifier_input=True), b) for b in batches]
+    z = torch.cat([o["classifier_input"] for o, _ in outs])
+    # the head in evaluation mode too: a batch-normalised one must not read (or update) batch statistics
+    _, val_cl = _scores(model.prob, z, torch.cat([model.classifier_targets(o, b) for o, b in outs]))
+    dead = _dead_units(model.prob, z)
     model.train(was)
-    return {"dead": int((~alive).sum()), "val_cl": ce / n, "val_minADE_5": float(torch.cat(ade).mean())}
+    cat = {k: torch.cat([o[k] for o, _ in outs]) for k in ("traj", "logits")}
+    val = _val_metrics(cat["traj"], cat["logits"], torch.cat([b["future"] for _, b in outs]))
+    return {"dead": dead, "val_cl": val_cl, "val_minADE_5": val["minADE_5"]}
 
 
 def run(variant: str, data: str, steps: int, seed: int, val_every: int, workers: int) -> list[dict]:

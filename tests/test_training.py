@@ -1037,8 +1037,9 @@ def test_classifier_units_probe_counts_dead_units_per_variant(data, tmp_path):
     for v, recs in res["runs"].items():
         assert [r["step"] for r in recs] == [0, 2], v
         assert all(0 <= r["dead"] <= 256 and math.isfinite(r["val_cl"]) for r in recs), v
-    # the same start for the paper's head: step 0 is the initialisation, which the variants share
-    for v in ("first-layer-lr", "leaky"):
+    # the same start for the paper's head: step 0 is the initialisation, which the variants share (and
+    # the batch norm's initial running statistics, read in evaluation mode, are the identity)
+    for v in ("first-layer-lr", "leaky", "batch"):
         a, b = res["runs"]["paper"][0], res["runs"][v][0]
         assert a["dead"] == b["dead"] and a["val_cl"] == pytest.approx(b["val_cl"], rel=1e-4), v
     model, opt, _ = cu.build("first-layer-lr", 0)

@@ -204,10 +204,11 @@ def refit_classifier(run: str | os.PathLike, data: str | os.PathLike, out: str |
 
 
 def _dead_units(head: torch.nn.Module, z: torch.Tensor) -> int:
-    """Units never positive over ``z``: of the head's first ReLU (MHA-JAM's classifier), or, for a
-    head without one (MTP's logit rows), of its input, the hidden features after MTP's ReLU."""
+    """Units never positive over ``z``: of the input of the head's first ReLU (or LeakyReLU:
+    ``scripts/classifier_units.py``'s variant; MHA-JAM's classifier), or, for a head without one
+    (MTP's logit rows), of its input, the hidden features after MTP's ReLU."""
     seq = isinstance(head, torch.nn.Sequential)
-    relu = [i for i, m in enumerate(head) if isinstance(m, torch.nn.ReLU)] if seq else []
+    relu = [i for i, m in enumerate(head) if isinstance(m, (torch.nn.ReLU, torch.nn.LeakyReLU))] if seq else []
     part = head[:relu[0]] if relu else torch.nn.Identity()
     with torch.no_grad():
         pre = torch.cat([part(z[i:i + 4096]) for i in range(0, len(z), 4096)])

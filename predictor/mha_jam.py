@@ -232,7 +232,7 @@ class MHAJAMConfig(ConfigBase):
     metrics (minADE_5 1.22 against 1.37, minADE_1 3.69 against 3.35)."""
     state_scale: tuple[float, float, float, float, float] | None = None
     """Divide each state (x, y, v, a, yaw_rate) by these five positive numbers before the trajectory
-    encoder's embedding (None: as they come, the paper's and every committed result's setting). The
+    encoder's embedding (None: as they come, the paper's setting and that of the unscaled results). The
     states are in metres, m/s, m/s^2 and rad/s: on the ``nuscenes`` preset's training split the
     neighbours' x and y have standard deviations of 12 and 15 m (up to 65 m), against 0.7 and 5 m
     for the target, and the LSTM shared by both sees them through one embedding. At PyTorch's default

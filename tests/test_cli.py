@@ -1,5 +1,6 @@
 import cv2
 import numpy as np
+import pytest
 from PIL import Image
 
 from training.cli import main
@@ -30,3 +31,14 @@ def test_simulate_rejects_bad_config_and_paths(tmp_path, capsys):
     assert "did you mean 'max_vehicles'" in capsys.readouterr().err
     assert main(["simulate", "--seconds", "1", "--out", str(tmp_path / "x.avi"), "--quiet"]) == 2
     assert not list(tmp_path.iterdir())
+
+
+def test_train_help_names_every_training_preset(capsys):
+    # the help is written by hand (the parser does not import the training config); keep it in step
+    from training.config import TRAIN_PRESETS
+
+    with pytest.raises(SystemExit):
+        main(["train", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    for name in TRAIN_PRESETS:
+        assert name in text.split("training preset (")[1].split(")")[0], name

@@ -328,7 +328,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--data", required=True, help="dataset folder (from `jam generate`)")
     t.add_argument("--model", required=True, help="mha-jam (and its variants mha-a, mha-m, mha-sam, mha-jah, "
                    "mha-jam-offroad), mtp, multipath or covernet")
-    t.add_argument("--config", default="default", help="training preset (default, tiny, paper) or a JSON file")
+    t.add_argument("--config", default="default",
+                   help="training preset (default, tiny, quick, paper) or a JSON file")
     t.add_argument("--set", action="append", metavar="KEY=VALUE",
                    help="override a TrainConfig field (JSON value; dotted keys nest: model.modes=8; a nested "
                    "setting merges into the preset's, e.g. --config paper --set raster.fade_history=false)")

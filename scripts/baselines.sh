@@ -1,9 +1,9 @@
 #!/usr/bin/env bash
 # Reproduce results/nuscenes: MHA-JAM and the paper's baselines on the nuscenes preset (32,186 / 8,560 / 9,041
 # instances), Table I on test and on test_unseen (layouts never seen in training).
-# About 12 hours on 2 idle CPU cores (each MHA-JAM ~1 hour, ~45 min with the mlp decoder; the 12-epoch pair ~1.5 hours, the
+# About 13.5 hours on 2 idle CPU cores (each MHA-JAM ~1 hour, ~45 min with the mlp decoder; the 12-epoch pair ~1.5 hours, the
 # 20-epoch default MHA-JAM ~1 hour, MHA-JAM (off-road) ~1.3 hours, MTP ~25 min: it stops early; the two scaled 20-epoch
-# runs ~1 hour each, their classifier refits a few minutes each, the classifier-norm run ~1 hour);
+# runs ~1 hour each, their classifier refits a few minutes each, the classifier-norm runs ~1 and ~1.3 hours);
 # pass a device to use a GPU: bash scripts/baselines.sh cuda
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -53,15 +53,17 @@ for m in mha-jam mha-jam-offroad; do
   fi
 done
 # the same scaled MHA-JAM with its mode classifier's input standardised, trained once and refit
-# (results/nuscenes/classifier-norm)
-if [ ! -f "$RUNS/mha-jam-scaled-bn/best.pt" ]; then
-  .venv/bin/jam train --data "$DATA" --model mha-jam --set 'model.state_scale=[10,10,5,1,0.2]' \
-    --set model.classifier_norm=batch --out "$RUNS/mha-jam-scaled-bn" --device "$DEVICE"
-fi
-if [ ! -f "$RUNS/mha-jam-scaled-bn-refit/best.pt" ]; then
-  .venv/bin/jam refit-classifier --run "$RUNS/mha-jam-scaled-bn" --data "$DATA" --out "$RUNS/mha-jam-scaled-bn-refit" \
-    --device "$DEVICE"
-fi
+# (results/nuscenes/classifier-norm), and MHA-JAM (off-road) the same way (classifier-norm/offroad)
+for m in mha-jam mha-jam-offroad; do
+  if [ ! -f "$RUNS/$m-scaled-bn/best.pt" ]; then
+    .venv/bin/jam train --data "$DATA" --model "$m" --set 'model.state_scale=[10,10,5,1,0.2]' \
+      --set model.classifier_norm=batch --out "$RUNS/$m-scaled-bn" --device "$DEVICE"
+  fi
+  if [ ! -f "$RUNS/$m-scaled-bn-refit/best.pt" ]; then
+    .venv/bin/jam refit-classifier --run "$RUNS/$m-scaled-bn" --data "$DATA" --out "$RUNS/$m-scaled-bn-refit" \
+      --device "$DEVICE"
+  fi
+done
 MODELS=cv,oracle,mha-jam,mha-jam-offroad,mha-jam-mlp,mha-jam-offroad-mlp,mtp,multipath,covernet
 .venv/bin/jam evaluate --data "$DATA" --split test --models "$MODELS" \
   --runs "$RUNS" --device "$DEVICE" --out "$OUT"
@@ -80,6 +82,7 @@ eval_both "$OUT/default20-scaled" "cv,$RUNS/mha-jam-scaled"
 eval_both "$OUT/refit" "cv,$RUNS/mha-jam-scaled-refit"
 eval_both "$OUT/refit/offroad" "cv,$RUNS/mha-jam-offroad-scaled,$RUNS/mha-jam-offroad-scaled-refit"
 eval_both "$OUT/classifier-norm" "cv,$RUNS/mha-jam-scaled-bn,$RUNS/mha-jam-scaled-bn-refit"
+eval_both "$OUT/classifier-norm/offroad" "cv,$RUNS/mha-jam-offroad-scaled-bn,$RUNS/mha-jam-offroad-scaled-bn-refit"
 cp "$RUNS/mha-jam-default/metrics.jsonl" "$OUT/default20/train_mha-jam.jsonl"
 cp "$RUNS/mha-jam-offroad-default/metrics.jsonl" "$OUT/default20/train_mha-jam-offroad.jsonl"
 cp "$RUNS/mtp-default/metrics.jsonl" "$OUT/default20/train_mtp.jsonl"

@@ -34,6 +34,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from predictor.mha_jam import STATE_SCALE  # noqa: E402
 from predictor.registry import build_model, model_config  # noqa: E402
 from training.config import TrainConfig  # noqa: E402
 from training.datagen import _atomic_write_bytes  # noqa: E402
@@ -45,7 +46,6 @@ from training.train import _lr_factor, _to, make_optimizer  # noqa: E402
 VARIANTS = ("paper", "batch", "first-layer-lr", "layernorm", "leaky")
 #: the first layer's lr multiplier of ``first-layer-lr``: the decoder's fan-in (128) over the classifier's (2,048)
 FIRST_LAYER_LR = 1 / 16
-STATE_SCALE = [10, 10, 5, 1, 0.2]
 
 
 def _probe_steps(steps: int) -> list[int]:
@@ -59,7 +59,7 @@ def build(variant: str, seed: int) -> tuple[torch.nn.Module, torch.optim.Optimiz
     cfg = TrainConfig(seed=seed)
     extra = {"classifier_norm": "batch"} if variant == "batch" else {}
     torch.manual_seed(seed)
-    model = build_model("mha-jam", model_config("mha-jam", {"state_scale": STATE_SCALE, **extra}))
+    model = build_model("mha-jam", model_config("mha-jam", {"state_scale": list(STATE_SCALE), **extra}))
     if variant == "layernorm":
         model.prob = torch.nn.Sequential(torch.nn.LayerNorm(model.prob[0].in_features), *model.prob)
     elif variant == "leaky":

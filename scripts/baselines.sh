@@ -41,37 +41,28 @@ for m in mha-jam mha-jam-offroad mtp; do
     .venv/bin/jam train --data "$DATA" --model "$m" --out "$RUNS/$m-default" --device "$DEVICE"
   fi
 done
-# the default config with the encoder's states scaled (results/nuscenes/default20-scaled, refit/offroad), and each
-# run's mode classifier refit on the frozen model (results/nuscenes/refit)
+# train RUN (a folder under $RUNS) as MODEL with the given --set options unless it has finished, then refit its mode
+# classifier on the frozen model into RUN-refit unless that has finished
+train_and_refit() {
+  local run=$1 model=$2
+  shift 2
+  if [ ! -f "$RUNS/$run/best.pt" ]; then
+    .venv/bin/jam train --data "$DATA" --model "$model" "$@" --out "$RUNS/$run" --device "$DEVICE"
+  fi
+  if [ ! -f "$RUNS/$run-refit/best.pt" ]; then
+    .venv/bin/jam refit-classifier --run "$RUNS/$run" --data "$DATA" --out "$RUNS/$run-refit" --device "$DEVICE"
+  fi
+}
+SCALED=(--set 'model.state_scale=[10,10,5,1,0.2]')
 for m in mha-jam mha-jam-offroad; do
-  if [ ! -f "$RUNS/$m-scaled/best.pt" ]; then
-    .venv/bin/jam train --data "$DATA" --model "$m" --set 'model.state_scale=[10,10,5,1,0.2]' \
-      --out "$RUNS/$m-scaled" --device "$DEVICE"
-  fi
-  if [ ! -f "$RUNS/$m-scaled-refit/best.pt" ]; then
-    .venv/bin/jam refit-classifier --run "$RUNS/$m-scaled" --data "$DATA" --out "$RUNS/$m-scaled-refit" --device "$DEVICE"
-  fi
-done
-# the same scaled MHA-JAM with its mode classifier's input standardised, trained once and refit
-# (results/nuscenes/classifier-norm), and MHA-JAM (off-road) the same way (classifier-norm/offroad)
-for m in mha-jam mha-jam-offroad; do
-  if [ ! -f "$RUNS/$m-scaled-bn/best.pt" ]; then
-    .venv/bin/jam train --data "$DATA" --model "$m" --set 'model.state_scale=[10,10,5,1,0.2]' \
-      --set model.classifier_norm=batch --out "$RUNS/$m-scaled-bn" --device "$DEVICE"
-  fi
-  if [ ! -f "$RUNS/$m-scaled-bn-refit/best.pt" ]; then
-    .venv/bin/jam refit-classifier --run "$RUNS/$m-scaled-bn" --data "$DATA" --out "$RUNS/$m-scaled-bn-refit" \
-      --device "$DEVICE"
-  fi
+  # the default config with the encoder's states scaled (results/nuscenes/default20-scaled, refit/offroad), each
+  # run's classifier refit (results/nuscenes/refit)
+  train_and_refit "$m-scaled" "$m" "${SCALED[@]}"
+  # the same with the classifier's input standardised (results/nuscenes/classifier-norm, classifier-norm/offroad)
+  train_and_refit "$m-scaled-bn" "$m" "${SCALED[@]}" --set model.classifier_norm=batch
 done
 # MHA-JAM (off-road) with lambda_or = 0.5, the same way (results/nuscenes/classifier-norm/offroad-lambda05)
-if [ ! -f "$RUNS/or05/best.pt" ]; then
-  .venv/bin/jam train --data "$DATA" --model mha-jam-offroad --set 'model.state_scale=[10,10,5,1,0.2]' \
-    --set model.classifier_norm=batch --set model.offroad_weight=0.5 --out "$RUNS/or05" --device "$DEVICE"
-fi
-if [ ! -f "$RUNS/or05-refit/best.pt" ]; then
-  .venv/bin/jam refit-classifier --run "$RUNS/or05" --data "$DATA" --out "$RUNS/or05-refit" --device "$DEVICE"
-fi
+train_and_refit or05 mha-jam-offroad "${SCALED[@]}" --set model.classifier_norm=batch --set model.offroad_weight=0.5
 MODELS=cv,oracle,mha-jam,mha-jam-offroad,mha-jam-mlp,mha-jam-offroad-mlp,mtp,multipath,covernet
 .venv/bin/jam evaluate --data "$DATA" --split test --models "$MODELS" \
   --runs "$RUNS" --device "$DEVICE" --out "$OUT"

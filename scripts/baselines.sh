@@ -1,9 +1,9 @@
 #!/usr/bin/env bash
 # Reproduce results/nuscenes: MHA-JAM and the paper's baselines on the nuscenes preset (32,186 / 8,560 / 9,041
 # instances), Table I on test and on test_unseen (layouts never seen in training).
-# About 14.5 hours on 2 idle CPU cores (each MHA-JAM ~1 hour, ~45 min with the mlp decoder; the 12-epoch pair ~1.5 hours, the
+# About 15.5 hours on 2 idle CPU cores (each MHA-JAM ~1 hour, ~45 min with the mlp decoder; the 12-epoch pair ~1.5 hours, the
 # 20-epoch default MHA-JAM ~1 hour, MHA-JAM (off-road) ~1.3 hours, MTP ~25 min: it stops early; the two scaled 20-epoch
-# runs ~1 hour each, their classifier refits a few minutes each, the classifier-norm runs ~1, ~1.3 and ~1.1 hours);
+# runs ~1 hour each, their classifier refits a few minutes each, the classifier-norm runs ~1, ~1.3, ~1.1 and ~0.6-1.1 hours);
 # pass a device to use a GPU: bash scripts/baselines.sh cuda
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -63,6 +63,9 @@ for m in mha-jam mha-jam-offroad; do
 done
 # MHA-JAM (off-road) with lambda_or = 0.5, the same way (results/nuscenes/classifier-norm/offroad-lambda05)
 train_and_refit or05 mha-jam-offroad "${SCALED[@]}" --set model.classifier_norm=batch --set model.offroad_weight=0.5
+# and its second seed (classifier-norm/offroad-lambda05/seed1)
+train_and_refit or05-s1 mha-jam-offroad "${SCALED[@]}" --set model.classifier_norm=batch --set model.offroad_weight=0.5 \
+  --set seed=1
 MODELS=cv,oracle,mha-jam,mha-jam-offroad,mha-jam-mlp,mha-jam-offroad-mlp,mtp,multipath,covernet
 .venv/bin/jam evaluate --data "$DATA" --split test --models "$MODELS" \
   --runs "$RUNS" --device "$DEVICE" --out "$OUT"
@@ -83,6 +86,7 @@ eval_both "$OUT/refit/offroad" "cv,$RUNS/mha-jam-offroad-scaled,$RUNS/mha-jam-of
 eval_both "$OUT/classifier-norm" "cv,$RUNS/mha-jam-scaled-bn,$RUNS/mha-jam-scaled-bn-refit"
 eval_both "$OUT/classifier-norm/offroad" "cv,$RUNS/mha-jam-offroad-scaled-bn,$RUNS/mha-jam-offroad-scaled-bn-refit"
 eval_both "$OUT/classifier-norm/offroad-lambda05" "cv,$RUNS/or05,$RUNS/or05-refit"
+eval_both "$OUT/classifier-norm/offroad-lambda05/seed1" "cv,$RUNS/or05-s1,$RUNS/or05-s1-refit"
 cp "$RUNS/mha-jam-default/metrics.jsonl" "$OUT/default20/train_mha-jam.jsonl"
 cp "$RUNS/mha-jam-offroad-default/metrics.jsonl" "$OUT/default20/train_mha-jam-offroad.jsonl"
 cp "$RUNS/mtp-default/metrics.jsonl" "$OUT/default20/train_mtp.jsonl"
@@ -90,7 +94,7 @@ cp "$RUNS/mha-jam-offroad-mlp-12/metrics.jsonl" "$OUT/epochs12/train_mha-jam-off
 cp "$RUNS/mtp-12/metrics.jsonl" "$OUT/epochs12/train_mtp.jsonl"
 # the classifier-norm pages' training logs and refit summaries
 for pair in "mha-jam-scaled-bn:classifier-norm:mha-jam" "mha-jam-offroad-scaled-bn:classifier-norm/offroad:mha-jam-offroad" \
-            "or05:classifier-norm/offroad-lambda05:mha-jam-offroad"; do
+            "or05:classifier-norm/offroad-lambda05:mha-jam-offroad" "or05-s1:classifier-norm/offroad-lambda05/seed1:mha-jam-offroad"; do
   IFS=: read -r run page model <<< "$pair"
   mkdir -p "$OUT/$page/refit"
   cp "$RUNS/$run/metrics.jsonl" "$OUT/$page/train_$model.jsonl"

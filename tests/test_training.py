@@ -206,7 +206,8 @@ def test_bf16_autocast_engages_inside_the_forward_pass(data, tmp_path, monkeypat
     assert np.isfinite(s["minADE_5"])
     assert seen and set(seen) == {torch.bfloat16}  # training and validation batches alike
     seen.clear()
-    train(data, "covernet", _cfg(epochs=1), tmp_path / "fp32", progress=False)
+    # bf16=false, not the default "auto": on a CPU with avx512_bf16 or AMX, auto chooses bf16
+    train(data, "covernet", _cfg(epochs=1, bf16=False), tmp_path / "fp32", progress=False)
     assert seen and set(seen) == {torch.float32}
 
 
@@ -572,6 +573,18 @@ def test_bf16_is_chosen_by_a_measured_probe_unless_overridden(monkeypatch):
     assert train_config("default").bf16 == "auto"
     with pytest.raises(ValueError, match="TrainConfig.bf16"):
         train_config("default", bf16="yes")
+
+
+def test_train_says_which_precision_its_forward_pass_runs_in_and_why(data, tmp_path, monkeypatch, capsys):
+    import predictor.mha_jam as M
+
+    train(data, "covernet", _cfg(epochs=1, bf16=False), tmp_path / "a")
+    assert "covernet: forward pass in float32 on cpu (bf16=false set)" in capsys.readouterr().out
+    monkeypatch.setattr(M, "probe_bf16", lambda: {"fp32_gflops": 100.0, "bf16_gflops": 612.4, "use_bf16": True})
+    train(data, "covernet", _cfg(epochs=1, bf16="auto"), tmp_path / "b")
+    out = capsys.readouterr().out
+    assert "covernet: forward pass in bf16 autocast on cpu (bf16=auto: measured bf16 matmul 612 against fp32 100" in out
+    assert json.loads((tmp_path / "b" / "config.json").read_text())["bf16"] is True
 
 
 def test_ablate_trains_every_variant_and_head_count_resumes_and_reports(data, tmp_path, monkeypatch):

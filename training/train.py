@@ -119,6 +119,20 @@ def _to(batch: dict[str, torch.Tensor], device: torch.device, channels_last: boo
     return out
 
 
+def _precision_reason(setting: bool | str, dev: torch.device) -> str:
+    """Why the run's forward pass has its precision, for the line ``train`` prints at its start: a
+    run's accuracy can depend on it, and ``bf16="auto"`` decides it per machine."""
+    if isinstance(setting, bool):
+        return f"bf16={str(setting).lower()} set"
+    if dev.type != "cpu":
+        return f"bf16=auto: {dev.type} bf16 support"
+    from predictor.mha_jam import probe_bf16
+
+    p = probe_bf16()  # cached: the measurement use_bf16 made
+    return (f"bf16=auto: measured bf16 matmul {p['bf16_gflops']:.0f} against fp32 {p['fp32_gflops']:.0f} GFLOP/s; "
+            "--set bf16=false or true overrides")
+
+
 def _autocast(dev: torch.device, bf16: bool):
     """The precision of the forward pass (training and validation alike): bf16 autocast when
     ``bf16`` (``TrainConfig.bf16`` resolved by :func:`training.distributed.use_bf16`), else float32.
@@ -255,6 +269,10 @@ def train(data: str | os.PathLike, model_name: str, config: TrainConfig, out: st
         from torch.utils.tensorboard import SummaryWriter
 
         writer = SummaryWriter(str(out / "tb"), purge_step=state["step"] + 1 if ck is not None else None)
+    if progress and dist.main:
+        tqdm.write(f"{model_name}: forward pass in {'bf16 autocast' if bf16 else 'float32'} on {dev} "
+                   f"({_precision_reason(config.bf16, dev)})")
+
     def amp():
         return _autocast(dev, bf16)
 

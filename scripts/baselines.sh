@@ -63,9 +63,9 @@ for m in mha-jam mha-jam-offroad; do
 done
 # MHA-JAM (off-road) with lambda_or = 0.5, the same way (results/nuscenes/classifier-norm/offroad-lambda05)
 train_and_refit or05 mha-jam-offroad "${SCALED[@]}" --set model.classifier_norm=batch --set model.offroad_weight=0.5
-# and its second seed (classifier-norm/offroad-lambda05/seed1)
+# and its second seed, in float32 whatever bf16=auto would choose (classifier-norm/offroad-lambda05/seed1)
 train_and_refit or05-s1 mha-jam-offroad "${SCALED[@]}" --set model.classifier_norm=batch --set model.offroad_weight=0.5 \
-  --set seed=1
+  --set seed=1 --set bf16=false
 MODELS=cv,oracle,mha-jam,mha-jam-offroad,mha-jam-mlp,mha-jam-offroad-mlp,mtp,multipath,covernet
 .venv/bin/jam evaluate --data "$DATA" --split test --models "$MODELS" \
   --runs "$RUNS" --device "$DEVICE" --out "$OUT"

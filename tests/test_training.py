@@ -568,7 +568,8 @@ def test_bf16_is_chosen_by_a_measured_probe_unless_overridden(monkeypatch):
     cpu = torch.device("cpu")
     assert use_bf16(True, cpu) is True and use_bf16(False, cpu) is False  # the user's override wins
     for fast in (True, False):
-        monkeypatch.setattr(M, "probe_bf16", lambda fast=fast: {"use_bf16": fast})
+        probe = {"fp32_gflops": 100.0, "bf16_gflops": 50.0, "use_bf16": fast}
+        monkeypatch.setattr(M, "probe_bf16", lambda probe=probe: probe)
         assert use_bf16("auto", cpu) is fast
     assert train_config("default").bf16 == "auto"
     with pytest.raises(ValueError, match="TrainConfig.bf16"):

@@ -98,14 +98,23 @@ def use_bf16(setting: bool | str, dev: torch.device) -> bool:
     override); for ``"auto"``, where it pays: a CUDA device that supports bf16, or a CPU whose
     measured bf16 matmul beats fp32 by 1.2x (:func:`predictor.mha_jam.probe_bf16`: AMX machines run
     it ~6x faster, CPUs without AMX or avx512_bf16 ~4x slower)."""
+    return bf16_choice(setting, dev)[0]
+
+
+def bf16_choice(setting: bool | str, dev: torch.device) -> tuple[bool, str]:
+    """:func:`use_bf16`'s answer and why, in words (``jam train`` prints it: a run's numbers depend
+    on its precision, and ``"auto"`` decides it per machine)."""
     if isinstance(setting, bool):
-        return setting
+        return setting, f"bf16={str(setting).lower()} set"
     if setting != "auto":
         raise ValueError(f"bf16 must be true, false or 'auto', got {setting!r}")
     if dev.type == "cuda":
-        return bool(torch.cuda.is_bf16_supported())
+        ok = bool(torch.cuda.is_bf16_supported())
+        return ok, f"bf16=auto: this CUDA device {'supports' if ok else 'does not support'} bf16"
     if dev.type != "cpu":
-        return False
+        return False, f"bf16=auto: float32 on {dev.type}"
     from predictor.mha_jam import probe_bf16
 
-    return bool(probe_bf16()["use_bf16"])
+    p = probe_bf16()
+    return bool(p["use_bf16"]), (f"bf16=auto: measured bf16 matmul {p['bf16_gflops']:.0f} against fp32 "
+                                 f"{p['fp32_gflops']:.0f} GFLOP/s; --set bf16=false or true overrides")

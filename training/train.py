@@ -58,7 +58,7 @@ from .checkpoint import (
 from .config import TRAIN_PRESETS, VAL_KS, TrainConfig, deep_merge, metric_names, train_config
 from .datagen import _atomic_write_bytes, load_manifest
 from .dataset import PredictionDataset, collate
-from .distributed import Dist, init_distributed, resolve_device, use_bf16
+from .distributed import Dist, bf16_choice, init_distributed, resolve_device
 
 __all__ = ["train", "TrainConfig", "TRAIN_PRESETS", "train_config", "load_checkpoint", "load_run", "CheckpointError",
            "CHECKPOINT_FORMAT", "VAL_KS", "RESUMABLE_CHANGES", "dataset_fingerprint", "resolve_device",
@@ -117,20 +117,6 @@ def _to(batch: dict[str, torch.Tensor], device: torch.device, channels_last: boo
     if channels_last and "raster" in out:
         out["raster"] = out["raster"].contiguous(memory_format=torch.channels_last)
     return out
-
-
-def _precision_reason(setting: bool | str, dev: torch.device) -> str:
-    """Why the run's forward pass has its precision, for the line ``train`` prints at its start: a
-    run's accuracy can depend on it, and ``bf16="auto"`` decides it per machine."""
-    if isinstance(setting, bool):
-        return f"bf16={str(setting).lower()} set"
-    if dev.type != "cpu":
-        return f"bf16=auto: {dev.type} bf16 support"
-    from predictor.mha_jam import probe_bf16
-
-    p = probe_bf16()  # cached: the measurement use_bf16 made
-    return (f"bf16=auto: measured bf16 matmul {p['bf16_gflops']:.0f} against fp32 {p['fp32_gflops']:.0f} GFLOP/s; "
-            "--set bf16=false or true overrides")
 
 
 def _autocast(dev: torch.device, bf16: bool):
@@ -239,7 +225,7 @@ def train(data: str | os.PathLike, model_name: str, config: TrainConfig, out: st
     if dist.world > 1:
         ddp = torch.nn.parallel.DistributedDataParallel(model, device_ids=[dev.index] if dev.type == "cuda" else None)
     opt = make_optimizer(model, config)
-    bf16 = use_bf16(config.bf16, dev)
+    bf16, bf16_why = bf16_choice(config.bf16, dev)
     state = {"epoch": 0, "step": 0, "best": math.inf, "best_epoch": -1, "bad_epochs": 0, "history": [],
              "schedule_epochs": config.epochs}
     if ck is not None:
@@ -270,8 +256,7 @@ def train(data: str | os.PathLike, model_name: str, config: TrainConfig, out: st
 
         writer = SummaryWriter(str(out / "tb"), purge_step=state["step"] + 1 if ck is not None else None)
     if progress and dist.main:
-        tqdm.write(f"{model_name}: forward pass in {'bf16 autocast' if bf16 else 'float32'} on {dev} "
-                   f"({_precision_reason(config.bf16, dev)})")
+        tqdm.write(f"{model_name}: forward pass in {'bf16 autocast' if bf16 else 'float32'} on {dev} ({bf16_why})")
 
     def amp():
         return _autocast(dev, bf16)

@@ -21,7 +21,10 @@ MTP, MHA-JAM mlp, MHA-JAM, ...), so their ratios are side by side even on a nois
   ``nn.LSTM`` with the same weights (``decoder_fused_*``): forward and backward over B L = 512 rows
   (a training batch), and forward without gradients over 256 rows (16 targets); and
   ``decoder_sparse_train_ms_512_rows``, the backward that recomputes only the rows with a gradient,
-  given one row in 16 (MHA-JAM's training loss reaches the best of its 16 modes only).
+  given one row in 16 (MHA-JAM's training loss reaches the best of its 16 modes only). Where bf16
+  autocast is on, the same training call under autocast: ``decoder_sparse_autocast_train_ms_512_rows``
+  (autocast's fused LSTM forward, the rows with a gradient recomputed in float32: the model's path)
+  and ``decoder_fused_autocast_train_ms_512_rows`` (every row back-propagated through the bf16 LSTM).
 * paper: MHA-JAM's paper config (500x500 raster at 0.1 m/px, resized to 224x224, ResNet-50 cut
   after conv3_x: 28x28x512) vs MTP on the same trunk fed 224x224 directly (MTP has no resize; the
   resize is MHA-JAM's cost, counted in its figure).
@@ -141,10 +144,12 @@ def infer_call(name: str, cfg: dict, batch: dict, bf16: bool):
     return call
 
 
-def decoder_ms(rows: int, train: bool, blocks: int, steps: int) -> dict[str, float]:
+def decoder_ms(rows: int, train: bool, blocks: int, steps: int, bf16: bool = False) -> dict[str, float]:
     """Milliseconds per call of the decoder LSTM, same weights: ``const`` (const_input_lstm),
     ``fused`` (nn.LSTM) and, training, ``sparse`` (const_input_lstm with ``sparse_rows``, the
-    gradient on one row in 16: the best of L = 16 modes, as MHA-JAM's training loss)."""
+    gradient on one row in 16: the best of L = 16 modes, as MHA-JAM's training loss); training with
+    ``bf16``, also ``fused_autocast`` and ``sparse_autocast``, the two under bf16 autocast (the
+    decoder's path there since 2026-12-24, and the one before it)."""
     torch.manual_seed(0)
     lstm = torch.nn.LSTM(128, 128, batch_first=True)
     w = (lstm.weight_ih_l0, lstm.weight_hh_l0, lstm.bias_ih_l0, lstm.bias_hh_l0)
@@ -165,6 +170,15 @@ def decoder_ms(rows: int, train: bool, blocks: int, steps: int) -> dict[str, flo
         calls[k] = call
     if train:
         calls["sparse"] = lambda: (const_input_lstm(z, *w, 12, sparse_rows=True) * g_best).sum().backward()
+    if train and bf16:
+        def autocast(fn):
+            def call():
+                with torch.autocast("cpu", dtype=torch.bfloat16):
+                    out = fn()
+                (out.float() * g_best).sum().backward()
+            return call
+        calls["fused_autocast"] = autocast(fns["fused"])
+        calls["sparse_autocast"] = autocast(lambda: const_input_lstm(z, *w, 12, sparse_rows=True))
     r = _median_rates(calls, 1, blocks, steps)
     return {k: 1000.0 / v for k, v in r.items()}
 
@@ -208,12 +222,16 @@ def main() -> None:
     print(f"  mlp decoder: train {mtr_:.1f} samples/s ({mtr_ / mtr:.2f}x MTP), "
           f"infer {mit_:.1f} ms ({mit_ / mit:.2f}x MTP)")
     for key, rows, train in (("train_ms_512_rows", 512, True), ("infer_ms_256_rows", 256, False)):
-        for k, v in decoder_ms(rows, train, args.blocks, 3 * args.steps).items():
+        for k, v in decoder_ms(rows, train, args.blocks, 3 * args.steps, bf16).items():
             res[f"decoder_{k}_{key}"] = v
     print(f"  LSTM decoder alone: train 512 rows {res['decoder_const_train_ms_512_rows']:.1f} ms "
           f"(fused nn.LSTM {res['decoder_fused_train_ms_512_rows']:.1f}; gradient on 32 rows, row-sparse "
           f"{res['decoder_sparse_train_ms_512_rows']:.1f}), no-grad 256 rows "
           f"{res['decoder_const_infer_ms_256_rows']:.1f} ms (fused {res['decoder_fused_infer_ms_256_rows']:.1f})")
+    if bf16:
+        print(f"  under bf16 autocast, train 512 rows, gradient on 32: row-sparse "
+              f"{res['decoder_sparse_autocast_train_ms_512_rows']:.1f} ms (the model's path), "
+              f"fused nn.LSTM {res['decoder_fused_autocast_train_ms_512_rows']:.1f}")
     if args.no_paper:
         res["paper_train_samples_per_second"] = res["mtp_paper_train_samples_per_second"] = None
     else:

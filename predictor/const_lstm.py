@@ -141,14 +141,18 @@ class _ConstInputLSTMRowRecompute(torch.autograd.Function):
     Exact: a row of zero output gradient adds exactly zero to every gradient. For a loss that
     reaches few rows (MHA-JAM's L_reg trains only the best of the L modes, L_cl reads no
     trajectory), that is one no-gradient pass over all rows plus a training pass over a 1/L share
-    of them, instead of a training pass over all."""
+    of them, instead of a training pass over all. Under autocast the forward is autocast's fused
+    LSTM (the values a plain ``nn.LSTM`` gives there) and the recompute runs in the weights' dtype."""
 
     @staticmethod
     def forward(ctx, z, w_ih, w_hh, b_ih, b_hh, steps):
-        hs = _run(z, w_ih, w_hh, b_ih + b_hh, steps, keep=False)[0]
+        if torch.is_autocast_enabled(z.device.type):
+            out = _fused(z, (w_ih, w_hh, b_ih, b_hh), steps)  # autocast's LSTM, in its dtype
+        else:
+            out = _run(z, w_ih, w_hh, b_ih + b_hh, steps, keep=False)[0].transpose(0, 1)
         ctx.save_for_backward(z, w_ih, w_hh, b_ih, b_hh)
         ctx.steps = steps
-        return hs.transpose(0, 1)
+        return out
 
     #: below this many rows the recompute runs as PyTorch's fused LSTM under autograd (its one call
     #: beats this module's ~30 small ops per step there; on 2 threads, forward and backward of 32
@@ -164,26 +168,34 @@ class _ConstInputLSTMRowRecompute(torch.autograd.Function):
         if rows.numel() == 0:  # no row reaches the loss: every gradient is zero
             zero = [torch.zeros_like(t) for t in (w_ih, w_hh, b_ih, b_hh)]
             return (torch.zeros_like(z) if need_dz else None), *zero, None
-        zr, dr = z.index_select(0, rows), dout.index_select(0, rows)
-        if rows.numel() < _ConstInputLSTMRowRecompute.FUSED_BELOW:
-            # recomputed as the forward ran: with gradients, and in the inputs' dtype whatever autocast
-            # context the backward is called from
-            with torch.enable_grad(), torch.autocast(zr.device.type, enabled=False):
-                leaves = [zr.detach().requires_grad_(need_dz)] + [w.detach().requires_grad_() for w in
-                                                                   (w_ih, w_hh, b_ih, b_hh)]
-                R, H = zr.shape[0], w_hh.shape[1]
-                h0 = zr.new_zeros(1, R, H)
-                out = torch.lstm(leaves[0][:, None].expand(-1, ctx.steps, -1), (h0, h0), leaves[1:], True, 1, 0.0,
-                                 True, False, True)[0]
-                grads = torch.autograd.grad(out, leaves if need_dz else leaves[1:], dr)
-            dzr = grads[0] if need_dz else None
-            dw_ih, dw_hh, db_ih, db_hh = grads[-4:]
-        else:
-            hs, acts, cs, tcs = _run(zr, w_ih, w_hh, b_ih + b_hh, ctx.steps, keep=True)
-            dzr, dw_ih, dw_hh, db_ih = _backward(zr, w_ih, w_hh, hs, acts, cs, tcs, dr, need_dz)
-            db_hh = db_ih
-        dz = z.new_zeros(z.shape).index_copy_(0, rows, dzr) if dzr is not None else None
+        # in the weights' dtype (a forward under autocast had z and dout in bf16), whatever autocast
+        # context the backward is called from
+        wdt = w_ih.dtype
+        zr, dr = z.index_select(0, rows).to(wdt), dout.index_select(0, rows).to(wdt)
+        with torch.autocast(zr.device.type, enabled=False):
+            if rows.numel() < _ConstInputLSTMRowRecompute.FUSED_BELOW:
+                # recomputed by the fused LSTM, with gradients
+                with torch.enable_grad():
+                    leaves = [zr.detach().requires_grad_(need_dz)] + [w.detach().requires_grad_() for w in
+                                                                       (w_ih, w_hh, b_ih, b_hh)]
+                    out = _fused(leaves[0], leaves[1:], ctx.steps, train=True)
+                    grads = torch.autograd.grad(out, leaves if need_dz else leaves[1:], dr)
+                dzr = grads[0] if need_dz else None
+                dw_ih, dw_hh, db_ih, db_hh = grads[-4:]
+            else:
+                hs, acts, cs, tcs = _run(zr, w_ih, w_hh, b_ih + b_hh, ctx.steps, keep=True)
+                dzr, dw_ih, dw_hh, db_ih = _backward(zr, w_ih, w_hh, hs, acts, cs, tcs, dr, need_dz)
+                db_hh = db_ih
+        dz = z.new_zeros(z.shape).index_copy_(0, rows, dzr.to(z.dtype)) if dzr is not None else None
         return dz, dw_ih, dw_hh, db_ih, db_hh, None
+
+
+def _fused(z, weights, steps: int, train: bool = False) -> torch.Tensor:
+    """[R, steps, H]: PyTorch's fused LSTM (as ``nn.LSTM`` calls it: autocast applies) fed ``z`` [R, I]
+    at every step, from a zero state."""
+    h0 = z.new_zeros(1, z.shape[0], weights[1].shape[1])
+    return torch.lstm(z[:, None].expand(-1, steps, -1), (h0, h0), list(weights), True, 1, 0.0, train, False,
+                      True)[0]
 
 
 def const_input_lstm(z: torch.Tensor, w_ih: torch.Tensor, w_hh: torch.Tensor, b_ih: torch.Tensor,
@@ -196,12 +208,24 @@ def const_input_lstm(z: torch.Tensor, w_ih: torch.Tensor, w_hh: torch.Tensor, b_
     ``sparse_rows``: the same values and gradients, computed for a loss whose gradient reaches few
     rows: the forward keeps no activations and the backward recomputes only the rows with a
     nonzero output gradient (:class:`_ConstInputLSTMRowRecompute`). Faster when few rows get a
-    gradient, slower (one extra forward) when all do."""
+    gradient, slower (one extra forward) when all do.
+
+    Under autocast on ``z``'s device the values are autocast's fused LSTM's (``nn.LSTM``'s, in bf16
+    there, with their rounding); with ``sparse_rows`` the backward then recomputes the rows with a
+    gradient in the weights' dtype (float32: the exact gradient at the same inputs, given the bf16
+    forward's output gradient) instead of back-propagating every row through the bf16 LSTM: on
+    the avx512_bf16 EPYC of 2026-12-24, 512 rows of the decoder with one row in 16 reaching the
+    loss trained in ~11 ms this way against ~23 ms through autocast's LSTM (``bench/predictor_throughput.py``,
+    ``decoder_*_autocast`` keys)."""
     if steps < 1:
         raise ValueError(f"const_input_lstm: steps must be >= 1, got {steps}")
     if z.dim() != 2 or z.shape[1] != w_ih.shape[1]:
         raise ValueError(f"const_input_lstm: z must be [rows, {w_ih.shape[1]}], got {tuple(z.shape)}")
-    if torch.is_grad_enabled() and any(t.requires_grad for t in (z, w_ih, w_hh, b_ih, b_hh)):
-        fn = _ConstInputLSTMRowRecompute if sparse_rows else _ConstInputLSTM
-        return fn.apply(z, w_ih, w_hh, b_ih, b_hh, steps)
+    grad = torch.is_grad_enabled() and any(t.requires_grad for t in (z, w_ih, w_hh, b_ih, b_hh))
+    if grad and sparse_rows:
+        return _ConstInputLSTMRowRecompute.apply(z, w_ih, w_hh, b_ih, b_hh, steps)
+    if torch.is_autocast_enabled(z.device.type):  # autocast's own LSTM (in bf16, its gates too)
+        return _fused(z, (w_ih, w_hh, b_ih, b_hh), steps, train=grad)
+    if grad:
+        return _ConstInputLSTM.apply(z, w_ih, w_hh, b_ih, b_hh, steps)
     return _run(z, w_ih, w_hh, b_ih + b_hh, steps, keep=False)[0].transpose(0, 1)

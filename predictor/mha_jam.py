@@ -593,8 +593,10 @@ class _Decoder(nn.Module):
     runs as :func:`predictor.const_lstm.const_input_lstm` (the same function, with the constant
     input projected once: ~2x faster to train at a batch's B L = 512 rows, ~1.3x without gradients
     at 256; when only the best mode's 32 rows get a gradient, ``sparse_rows``, another ~1.9x, ~4x
-    faster than the fused ``nn.LSTM``; see ``bench/predictor_throughput.py``); on CUDA, under
-    autocast, or for fewer rows, as the fused ``nn.LSTM``."""
+    faster than the fused ``nn.LSTM``; see ``bench/predictor_throughput.py``). Under CPU autocast
+    the values are the fused ``nn.LSTM``'s in bf16, and with ``sparse_rows`` the backward still
+    recomputes only the rows with a gradient (in float32: ~2x faster than back-propagating all
+    512 rows through the bf16 LSTM). On CUDA, or for fewer rows, it is the fused ``nn.LSTM``."""
 
     #: below this many rows the fused nn.LSTM's one call beats the constant-input loop's ~11 small
     #: ops per step (measured on one thread: 6 rows 0.5 against 1.2 ms without gradients, 1.5
@@ -611,8 +613,10 @@ class _Decoder(nn.Module):
         (on the constant-input path the backward then recomputes only those rows; the values and
         gradients are the same either way)."""
         m = self.lstm
-        if (z.device.type == "cpu" and z.shape[0] >= self.CONST_MIN_ROWS and z.dtype == m.weight_ih_l0.dtype
-                and not torch.is_autocast_enabled("cpu")):
+        # under autocast const_input_lstm runs autocast's fused LSTM itself, except for the backward
+        # of sparse_rows (only the rows with a gradient, recomputed in float32)
+        if (z.device.type == "cpu" and z.shape[0] >= self.CONST_MIN_ROWS
+                and (z.dtype == m.weight_ih_l0.dtype or torch.is_autocast_enabled("cpu"))):
             return const_input_lstm(z, m.weight_ih_l0, m.weight_hh_l0, m.bias_ih_l0, m.bias_hh_l0, steps,
                                     sparse_rows=sparse_rows)
         return m(z[:, None].expand(-1, steps, -1))[0]

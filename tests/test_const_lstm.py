@@ -87,6 +87,36 @@ def test_sparse_rows_gives_the_same_values_and_gradients(rows_with_grad, monkeyp
         torch.testing.assert_close(b, a, rtol=1e-10, atol=1e-12)
 
 
+@pytest.mark.parametrize("z_dtype", [torch.float32, torch.bfloat16])
+@pytest.mark.parametrize("rows_with_grad", [0, 3, 60])
+def test_sparse_rows_under_autocast_keep_autocasts_values_and_give_float32_gradients(rows_with_grad, z_dtype):
+    """Under CPU autocast, ``sparse_rows``: the values are autocast's nn.LSTM's, bit for bit (bf16);
+    the backward recomputes the rows with a gradient in float32, so every gradient equals the float32
+    LSTM's at the same inputs for the bf16 output gradient, and dz comes back in z's dtype."""
+    m, w = _lstm(16, 8)
+    z = torch.randn(64, 16).to(z_dtype).requires_grad_()
+    g = torch.zeros(64, 5, 8)
+    rows = torch.randperm(64)[:rows_with_grad]
+    g[rows] = torch.randn(rows_with_grad, 5, 8)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out = const_input_lstm(z, *w, 5, sparse_rows=True)
+        with torch.no_grad():
+            want_out = m(z[:, None].expand(-1, 5, -1))[0]
+            plain = const_input_lstm(z, *w, 5)  # without sparse_rows (and without gradients): the same
+    assert out.dtype == torch.bfloat16 and type(out.grad_fn).__name__ == "_ConstInputLSTMRowRecomputeBackward"
+    torch.testing.assert_close(out, want_out, rtol=0, atol=0)
+    torch.testing.assert_close(plain, want_out, rtol=0, atol=0)
+    got = torch.autograd.grad((out.float() * g).sum(), [z, *w])
+    assert got[0].dtype == z_dtype
+    z32 = z.detach().float().requires_grad_()
+    ref = m(z32[:, None].expand(-1, 5, -1))[0]
+    want = torch.autograd.grad((ref * g.bfloat16().float()).sum(), [z32, *w])
+    for name, a, b in zip(("z", "w_ih", "w_hh", "b_ih", "b_hh"), want, got, strict=True):
+        a = a.to(b.dtype)
+        tol = {"rtol": 1e-2, "atol": 1e-3} if b.dtype == torch.bfloat16 else {"rtol": 1e-4, "atol": 1e-5}
+        torch.testing.assert_close(b, a, msg=lambda s, name=name: f"d/d{name}: {s}", **tol)
+
+
 def test_gradcheck():
     torch.manual_seed(1)
     args = [torch.randn(3, 4, dtype=torch.float64, requires_grad=True)]
@@ -113,3 +143,21 @@ def test_the_models_decoder_equals_its_nn_lstm_and_keeps_its_state_dict_keys():
         ref = model.decoder.lstm(z[:, None].expand(-1, 6, -1))[0]
         torch.testing.assert_close(out, ref, rtol=1e-5, atol=1e-6)
         assert (type(out.grad_fn).__name__ == "_ConstInputLSTMBackward") == const
+
+
+def test_the_models_decoder_under_autocast_recomputes_only_rows_with_a_gradient_in_training():
+    """Under CPU bf16 autocast the model's decoder gives autocast's nn.LSTM values; asked for
+    ``sparse_rows`` (training without the off-road term) its backward is the row recompute, and
+    without it every row back-propagates through autocast's LSTM."""
+    cfg = MHAJAMConfig(modes=4, head_dim=8, embed_dim=8, encoder_hidden=8, decoder_hidden=16, hidden=16,
+                       future_steps=6, grid=(8, 8), backbone={"widths": [4, 8, 8]})
+    dec = MHAJAM(cfg).decoder
+    z = torch.randn(dec.CONST_MIN_ROWS, dec.lstm.input_size, requires_grad=True)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        ref = dec.lstm(z[:, None].expand(-1, 6, -1))[0]
+        sparse, full = dec(z, 6, sparse_rows=True), dec(z, 6)
+    assert type(sparse.grad_fn).__name__ == "_ConstInputLSTMRowRecomputeBackward"
+    assert "ConstInputLSTM" not in type(full.grad_fn).__name__
+    for out in (sparse, full):
+        assert out.dtype == torch.bfloat16
+        torch.testing.assert_close(out, ref, rtol=0, atol=0)

@@ -215,8 +215,8 @@ def const_input_lstm(z: torch.Tensor, w_ih: torch.Tensor, w_hh: torch.Tensor, b_
     gradient in the weights' dtype (float32: the exact gradient at the same inputs, given the bf16
     forward's output gradient) instead of back-propagating every row through the bf16 LSTM: on
     the avx512_bf16 EPYC of 2026-12-24, 512 rows of the decoder with one row in 16 reaching the
-    loss trained in ~11 ms this way against ~23 ms through autocast's LSTM (``bench/predictor_throughput.py``,
-    ``decoder_*_autocast`` keys)."""
+    loss trained in 7.0-7.3 ms this way against 13.4-22.8 ms through autocast's LSTM (two runs of
+    ``bench/predictor_throughput.py``, its ``decoder_*_autocast_train_ms_512_rows`` keys)."""
     if steps < 1:
         raise ValueError(f"const_input_lstm: steps must be >= 1, got {steps}")
     if z.dim() != 2 or z.shape[1] != w_ih.shape[1]:

@@ -595,7 +595,7 @@ class _Decoder(nn.Module):
     at 256; when only the best mode's 32 rows get a gradient, ``sparse_rows``, another ~1.9x, ~4x
     faster than the fused ``nn.LSTM``; see ``bench/predictor_throughput.py``). Under CPU autocast
     the values are the fused ``nn.LSTM``'s in bf16, and with ``sparse_rows`` the backward still
-    recomputes only the rows with a gradient (in float32: ~2x faster than back-propagating all
+    recomputes only the rows with a gradient (in float32: 2-3x faster than back-propagating all
     512 rows through the bf16 LSTM). On CUDA, or for fewer rows, it is the fused ``nn.LSTM``."""
 
     #: below this many rows the fused nn.LSTM's one call beats the constant-input loop's ~11 small

@@ -12,33 +12,37 @@ DATA=${DATA:-data/nuscenes}
 RUNS=${RUNS:-runs/nuscenes}
 EPOCHS=${EPOCHS:-8}
 OUT=${OUT:-results/nuscenes}
+# float32 by default, as the committed runs most likely trained (their machines measured bf16 slower, so bf16=auto
+# meant float32); BF16=auto lets each machine choose (bf16 autocast where it is faster: CUDA, AMX, avx512_bf16),
+# at other rounding than the committed results: e.g. BF16=auto bash scripts/baselines.sh cuda
+BF16=${BF16:-false}
 bash scripts/setup.sh
 .venv/bin/jam generate --preset nuscenes --out "$DATA"          # resumes; a finished dataset is kept
 for m in mha-jam mha-jam-offroad mtp multipath covernet; do
   if [ ! -f "$RUNS/$m/best.pt" ]; then
-    .venv/bin/jam train --data "$DATA" --model "$m" --set epochs="$EPOCHS" --out "$RUNS/$m" --device "$DEVICE"
+    .venv/bin/jam train --data "$DATA" --set bf16="$BF16" --model "$m" --set epochs="$EPOCHS" --out "$RUNS/$m" --device "$DEVICE"
   fi
 done
 # MHA-JAM and MHA-JAM (off-road) with the mlp decoder instead of the paper's LSTM (model.decoder)
 for m in mha-jam mha-jam-offroad; do
   if [ ! -f "$RUNS/$m-mlp/best.pt" ]; then
-    .venv/bin/jam train --data "$DATA" --model "$m" --set epochs="$EPOCHS" --set model.decoder=mlp \
+    .venv/bin/jam train --data "$DATA" --set bf16="$BF16" --model "$m" --set epochs="$EPOCHS" --set model.decoder=mlp \
       --set model.decoder_hidden=256 --out "$RUNS/$m-mlp" --device "$DEVICE"
   fi
 done
 # 12 epochs: MHA-JAM (off-road, mlp decoder) and MTP at equal budget (results/nuscenes/epochs12)
 if [ ! -f "$RUNS/mha-jam-offroad-mlp-12/best.pt" ]; then
-  .venv/bin/jam train --data "$DATA" --model mha-jam-offroad --set epochs=12 --set model.decoder=mlp \
+  .venv/bin/jam train --data "$DATA" --set bf16="$BF16" --model mha-jam-offroad --set epochs=12 --set model.decoder=mlp \
     --set model.decoder_hidden=256 --out "$RUNS/mha-jam-offroad-mlp-12" --device "$DEVICE"
 fi
 if [ ! -f "$RUNS/mtp-12/best.pt" ]; then
-  .venv/bin/jam train --data "$DATA" --model mtp --set epochs=12 --out "$RUNS/mtp-12" --device "$DEVICE"
+  .venv/bin/jam train --data "$DATA" --set bf16="$BF16" --model mtp --set epochs=12 --out "$RUNS/mtp-12" --device "$DEVICE"
 fi
 # the default training config as it stands (20 epochs, cosine, patience 5): the paper's MHA-JAM (results/nuscenes/default20)
 # MHA-JAM (off-road) (results/nuscenes/default20/offroad) and MTP at that equal budget (results/nuscenes/default20/mtp)
 for m in mha-jam mha-jam-offroad mtp; do
   if [ ! -f "$RUNS/$m-default/best.pt" ]; then
-    .venv/bin/jam train --data "$DATA" --model "$m" --out "$RUNS/$m-default" --device "$DEVICE"
+    .venv/bin/jam train --data "$DATA" --set bf16="$BF16" --model "$m" --out "$RUNS/$m-default" --device "$DEVICE"
   fi
 done
 # train RUN (a folder under $RUNS) as MODEL with the given --set options unless it has finished, then refit its mode
@@ -47,7 +51,7 @@ train_and_refit() {
   local run=$1 model=$2
   shift 2
   if [ ! -f "$RUNS/$run/best.pt" ]; then
-    .venv/bin/jam train --data "$DATA" --model "$model" "$@" --out "$RUNS/$run" --device "$DEVICE"
+    .venv/bin/jam train --data "$DATA" --set bf16="$BF16" --model "$model" "$@" --out "$RUNS/$run" --device "$DEVICE"
   fi
   if [ ! -f "$RUNS/$run-refit/best.pt" ]; then
     .venv/bin/jam refit-classifier --run "$RUNS/$run" --data "$DATA" --out "$RUNS/$run-refit" --device "$DEVICE"
@@ -63,9 +67,9 @@ for m in mha-jam mha-jam-offroad; do
 done
 # MHA-JAM (off-road) with lambda_or = 0.5, the same way (results/nuscenes/classifier-norm/offroad-lambda05)
 train_and_refit or05 mha-jam-offroad "${SCALED[@]}" --set model.classifier_norm=batch --set model.offroad_weight=0.5
-# and its second seed, in float32 whatever bf16=auto would choose (classifier-norm/offroad-lambda05/seed1)
+# and its second seed (classifier-norm/offroad-lambda05/seed1)
 train_and_refit or05-s1 mha-jam-offroad "${SCALED[@]}" --set model.classifier_norm=batch --set model.offroad_weight=0.5 \
-  --set seed=1 --set bf16=false
+  --set seed=1
 MODELS=cv,oracle,mha-jam,mha-jam-offroad,mha-jam-mlp,mha-jam-offroad-mlp,mtp,multipath,covernet
 .venv/bin/jam evaluate --data "$DATA" --split test --models "$MODELS" \
   --runs "$RUNS" --device "$DEVICE" --out "$OUT"

@@ -463,8 +463,13 @@ def test_cli_train_and_evaluate(data, tmp_path, capsys):
     sets = [f"--set={k}={json.dumps(v)}" for k, v in TINY.items()] + ["--set=epochs=1"]
     assert jam(["train", "--data", str(data), "--model", "covernet", "--out", str(run), "--quiet", *sets]) == 0
     assert jam(["evaluate", "--data", str(data), "--models", f"cv,{run}", "--out", str(tmp_path / "res"),
-                "--workers", "0", "--quiet"]) == 0
+                "--workers", "0", "--quiet", "--max-k", "20"]) == 0
     assert "covernet" in capsys.readouterr().out
+    curves = json.loads((tmp_path / "res" / "curves.json").read_text())["curves"]["covernet"]
+    assert {"minADE_20", "minADE_15", "missrate_20_2"} <= set(curves) and "minADE_21" not in curves
+    assert jam(["evaluate", "--data", str(data), "--models", "cv", "--out", str(tmp_path / "r2"), "--max-k", "10"]) == 2
+    assert "--max-k must be at least 15" in capsys.readouterr().err
+    assert not (tmp_path / "r2").exists()
     assert jam(["train", "--data", str(data), "--model", "mtp", "--out", str(tmp_path / "x"), "--set", "epoch=1"]) == 2
     assert "did you mean 'epochs'" in capsys.readouterr().err
 

@@ -210,9 +210,11 @@ def _refit(args: argparse.Namespace) -> int:
 def _evaluate(args: argparse.Namespace) -> int:
     from .evaluate import TABLE1_METRICS, evaluate
 
+    if args.max_k < 15:
+        raise ValueError(f"--max-k must be at least 15 (Table I reads k = 1, 5, 10 and 15), got {args.max_k}")
     rep = evaluate(args.data, [m for m in args.models.split(",")], args.out, split=args.split, runs=args.runs,
                    device=args.device, batch_size=args.batch_size, workers=args.workers,
-                   max_instances=args.max_instances, progress=not args.quiet)
+                   max_instances=args.max_instances, progress=not args.quiet, ks=tuple(range(1, args.max_k + 1)))
     w = max(len(n) for n in rep["table1"]) + 2
     print(f"Table I on {rep['split']} ({rep['instances']} instances)")
     print(" " * w + " ".join(f"{m:>13s}" for m in TABLE1_METRICS))
@@ -350,6 +352,8 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--batch-size", type=int, default=64)
     e.add_argument("--workers", type=int, default=2, help="DataLoader worker processes")
     e.add_argument("--max-instances", type=int, default=0, help="evaluate the first N instances only (0: all)")
+    e.add_argument("--max-k", type=int, default=15, help="the curves' largest k (curves.json, metrics_vs_k.png: "
+                   "k = 1..K; at least 15), e.g. 20 for a model of L = 20 modes")
     e.add_argument("--quiet", action="store_true")
     e.set_defaults(func=_evaluate)
     a = sub.add_parser("ablate", help="the paper's ablations of MHA-JAM (variants and the number of heads): "

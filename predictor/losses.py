@@ -74,7 +74,7 @@ def offroad_distance(points: torch.Tensor, distance: torch.Tensor, ahead_m: floa
     return d.reshape(points.shape[:-1]).to(points.dtype)
 
 
-BEST_MODES = ("nll", "ade")
+BEST_MODES = ("nll", "ade", "fde")
 
 
 def best_mode_losses(gauss: torch.Tensor, logits: torch.Tensor, future: torch.Tensor, unit_sigma: bool = False,
@@ -86,7 +86,8 @@ def best_mode_losses(gauss: torch.Tensor, logits: torch.Tensor, future: torch.Te
     ``select``: how l* is chosen. ``nll`` (the paper): the mode of least summed NLL, so L_reg is
     the min over modes. ``ade`` (MTP's choice, not the paper's): the mode whose means are closest
     to the ground truth on average (the ADE the metrics rank by), so the classifier learns which
-    mode is nearest rather than which one's sigmas fit best.
+    mode is nearest rather than which one's sigmas fit best. ``fde`` (neither's): the mode whose
+    mean at the last step is closest to the ground truth's endpoint (the FDE the metrics rank by).
 
     ``unit_sigma``: the same losses with every Gaussian's sigmas held at 1 m and rho at 0 (the
     predicted ones ignored): the NLL is then ``ln 2pi + |y - mu|^2 / 2`` per step, a squared error,
@@ -100,6 +101,8 @@ def best_mode_losses(gauss: torch.Tensor, logits: torch.Tensor, future: torch.Te
         best = nll.detach().argmin(1)
     elif select == "ade":
         best = (y - gauss[..., :2]).detach().norm(dim=-1).mean(-1).argmin(1)
+    elif select == "fde":
+        best = (y[:, :, -1] - gauss[:, :, -1, :2]).detach().norm(dim=-1).argmin(1)
     else:
         raise ValueError(f"best_mode_losses: select must be one of {', '.join(BEST_MODES)}, got {select!r}")
     reg = nll.gather(1, best[:, None]).mean()

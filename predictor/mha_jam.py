@@ -198,7 +198,7 @@ class MHAJAMConfig(ConfigBase):
     better in the short ``val`` runs of ``cls_weight`` (minADE_1 / 5 / 10): with the ``mlp`` decoder
     3.58 / 1.51 / 1.06 against 3.42 / 1.42 / 1.25 for ``nll``; with the paper's decoder 4.12 / 2.00 /
     1.33 against 3.72 / 1.99 / 1.31. It spreads the modes (minADE_10 falls) but the most probable
-    ones get worse."""
+    ones get worse. ``fde``: the mode whose last mean is closest to the ground truth's endpoint."""
     offroad_weight: float = 0.0
     """lambda_or (0: the off-road term is reported but not trained on)."""
     map_coordinates: bool = False

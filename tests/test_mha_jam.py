@@ -561,8 +561,15 @@ def test_best_mode_ade_picks_the_nearest_means_and_trains_that_mode():
     assert torch.equal(by_ade, torch.ones(3, dtype=torch.long))
     torch.testing.assert_close(reg, nll[:, 1].mean())  # L_reg trains the ADE-best mode's NLL
     torch.testing.assert_close(cls, torch.nn.functional.cross_entropy(logits, by_ade))
+    # fde: the endpoint only. Mode 0 ends on the ground truth's endpoint, 3 m off everywhere else
+    gauss[:, 0, :, :2] = future + 3.0
+    gauss[:, 0, -1, :2] = future[:, -1]
+    _, _, by_fde = best_mode_losses(gauss, logits, future, select="fde")
+    _, _, by_ade = best_mode_losses(gauss, logits, future, select="ade")
+    assert torch.equal(by_fde, torch.zeros(3, dtype=torch.long))
+    assert torch.equal(by_ade, torch.ones(3, dtype=torch.long))
     with pytest.raises(ValueError, match="select"):
-        best_mode_losses(gauss, logits, future, select="fde")
+        best_mode_losses(gauss, logits, future, select="minade")
 
 
 def test_best_mode_is_a_validated_config_field_used_by_the_loss():
@@ -573,7 +580,7 @@ def test_best_mode_is_a_validated_config_field_used_by_the_loss():
     torch.testing.assert_close(m.loss(out, b)["regression"], ref[0])
     torch.testing.assert_close(m.loss(out, b)["classification"], ref[1])
     with pytest.raises(ValueError, match="best_mode"):
-        small(best_mode="fde")
+        small(best_mode="minade")
 
 
 def test_regression_warmup_counts_training_steps_then_switches_to_the_nll():

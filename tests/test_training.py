@@ -1002,6 +1002,42 @@ def test_refit_classifier_refits_only_the_mode_classifier(data, refit_sources, t
     assert not (tmp_path / "bad").exists()
 
 
+@pytest.mark.parametrize("name", ["mha-jam", "mtp"])
+def test_refit_classifier_target_chooses_the_mode_the_classifier_learns(data, refit_sources, tmp_path, name):
+    """--target: the classifier's targets are the mode of least NLL, average or final displacement
+    (each checked against a direct computation from the model's outputs), the refit run records
+    which, and a target the model cannot have or that does not exist is refused before any pass."""
+    from training import refit as R
+    from training.dataset import PredictionDataset, collate
+
+    src = refit_sources / name
+    model, _ = load_run(src)
+    ds = PredictionDataset(data, "val", verify=False)
+    batch = collate([ds[i] for i in range(16)])
+    with torch.no_grad():
+        out = model(batch)
+    d = (out["traj"] - batch["future"][:, None]).norm(dim=-1)  # [B, L, F]
+    assert torch.equal(R.mode_targets(model, out, batch, "ade"), d.mean(-1).argmin(1))
+    assert torch.equal(R.mode_targets(model, out, batch, "fde"), d[..., -1].argmin(1))
+    assert torch.equal(R.mode_targets(model, out, batch, "run"), model.classifier_targets(out, batch))
+    if name == "mha-jam":
+        from predictor.losses import bivariate_nll
+
+        nll = bivariate_nll(out["gauss"], batch["future"][:, None]).sum(-1)
+        assert torch.equal(R.mode_targets(model, out, batch, "nll"), nll.argmin(1))
+    else:
+        with pytest.raises(ValueError, match="--target nll needs a model with Gaussian outputs"):
+            R.refit_classifier(src, data, tmp_path / "bad", epochs=1, workers=0, progress=False, target="nll")
+    with pytest.raises(ValueError, match="--target must be one of run, nll, ade, fde"):
+        R.refit_classifier(src, data, tmp_path / "bad", epochs=1, workers=0, progress=False, target="minade")
+    assert not (tmp_path / "bad").exists()
+    out_dir = tmp_path / "refit-fde"
+    assert jam(["refit-classifier", "--run", str(src), "--data", str(data), "--out", str(out_dir), "--epochs", "1",
+                "--workers", "0", "--quiet", "--target", "fde"]) == 0
+    assert json.loads((out_dir / "refit.json").read_text())["target"] == "fde"
+    assert json.loads((out_dir / "config.json").read_text())["refit_classifier"]["target"] == "fde"
+
+
 def test_refit_classifier_leaves_no_partial_run(data, mha_run, tmp_path, monkeypatch):
     from training import refit as R
 

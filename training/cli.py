@@ -200,7 +200,7 @@ def _refit(args: argparse.Namespace) -> int:
 
     summary = refit_classifier(args.run, args.data, args.out, epochs=args.epochs, lr=args.lr,
                                batch_size=args.batch_size, seed=args.seed, device=args.device,
-                               workers=args.workers, progress=not args.quiet)
+                               workers=args.workers, progress=not args.quiet, target=args.target)
     print(markdown(summary), end="")
     print(f"kept epoch {summary['kept_epoch']} of {summary['epochs']} (best val {summary['select_metric']}); "
           f"wrote the run {args.out}")
@@ -393,6 +393,8 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--seed", type=int, default=0)
     f.add_argument("--device", default="cpu")
     f.add_argument("--workers", type=int, default=2, help="DataLoader worker processes of the context pass")
+    f.add_argument("--target", default="run", help="the mode the classifier learns to name: run (the run's own "
+                   "L_cl target, default), nll (least summed NLL), ade or fde (least average or final displacement)")
     f.add_argument("--quiet", action="store_true")
     f.set_defaults(func=_refit)
     r = sub.add_parser("rl", help="the PPO ego policy with or without the predictor feature")

@@ -46,14 +46,41 @@ from typing import Any
 import torch
 import torch.nn.functional as F
 
+from predictor.losses import best_mode_losses
 from predictor.metrics import topk_metrics
+from predictor.mha_jam import MHAJAM
 
 from .checkpoint import check_same_data, data_identity, load_checkpoint, model_from_checkpoint, save_checkpoint
 from .config import VAL_KS, metric_names
 from .dataset import PredictionDataset, collate
 from .distributed import resolve_device
 
-__all__ = ["refit_classifier", "classifier_features"]
+__all__ = ["refit_classifier", "classifier_features", "mode_targets", "REFIT_TARGETS"]
+
+#: what the refit classifier is trained to predict (``--target``): ``run``, the mode the run's own L_cl
+#: targets (MHA-JAM: ``MHAJAMConfig.best_mode``, the paper's least NLL by default; MTP: least average
+#: displacement); or, whatever the run trained on, the mode of least summed NLL (``nll``, models with
+#: Gaussian outputs only), of least average displacement (``ade``) or of least final displacement (``fde``)
+REFIT_TARGETS = ("run", "nll", "ade", "fde")
+
+
+def mode_targets(model: torch.nn.Module, out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor],
+                 target: str = "run") -> torch.Tensor:
+    """[B] the mode each instance's classifier target names (:data:`REFIT_TARGETS`)."""
+    if target == "run":
+        return model.classifier_targets(out, batch)
+    future = batch["future"].float()
+    if target == "nll":
+        if "gauss" not in out:
+            raise ValueError(f"refit-classifier: --target nll needs a model with Gaussian outputs (MHA-JAM); "
+                             f"{getattr(model, 'name', type(model).__name__)!r} predicts none")
+        return best_mode_losses(out["gauss"].float(), out["logits"].float(), future, select="nll")[2]
+    d = (out["traj"].detach().float() - future[:, None]).norm(dim=-1)  # [B, L, F]
+    if target == "ade":
+        return d.mean(-1).argmin(1)
+    if target == "fde":
+        return d[..., -1].argmin(1)
+    raise ValueError(f"refit-classifier: --target must be one of {', '.join(REFIT_TARGETS)}, got {target!r}")
 
 
 def _check_args(epochs: int, lr: float, batch_size: int, workers: int) -> None:
@@ -67,9 +94,10 @@ def _check_args(epochs: int, lr: float, batch_size: int, workers: int) -> None:
 @torch.no_grad()
 def classifier_features(model: torch.nn.Module, ds: PredictionDataset, *, batch_size: int = 128, workers: int = 0,
                         device: torch.device | str = "cpu", keep_traj: bool = False, progress: bool = False,
-                        desc: str = "") -> dict[str, torch.Tensor]:
+                        desc: str = "", target: str = "run") -> dict[str, torch.Tensor]:
     """Over the whole split ``ds``, in eval mode: ``z`` [n, L zdim] (the mode classifier's input),
-    ``best`` [n] (l*, as the model's loss chooses it), ``logits`` [n, L] (the model's own) and, with
+    ``best`` [n] (l*, as the model's loss chooses it; or as ``target`` says, :func:`mode_targets`),
+    ``logits`` [n, L] (the model's own) and, with
     ``keep_traj``, ``traj`` [n, L, F, 2] and ``future`` [n, F, 2] (all on the CPU, float32)."""
     from tqdm import tqdm
 
@@ -80,7 +108,7 @@ def classifier_features(model: torch.nn.Module, ds: PredictionDataset, *, batch_
     for batch in tqdm(dl, desc=desc or "contexts", unit="batch", disable=not progress, dynamic_ncols=True):
         batch = {k: v.to(device) for k, v in batch.items()}
         o = model(batch, classifier_input=True)
-        best = model.classifier_targets(o, batch)
+        best = mode_targets(model, o, batch, target)
         got = {"z": o["classifier_input"].float(), "best": best, "logits": o["logits"].float()}
         if keep_traj:
             got |= {"traj": o["traj"].float(), "future": batch["future"].float()}
@@ -104,13 +132,16 @@ def _val_metrics(traj: torch.Tensor, logits: torch.Tensor, future: torch.Tensor)
 
 def refit_classifier(run: str | os.PathLike, data: str | os.PathLike, out: str | os.PathLike, *, epochs: int = 80,
                      lr: float = 1e-3, batch_size: int = 256, seed: int = 0, device: str = "cpu", workers: int = 2,
-                     progress: bool = True) -> dict[str, Any]:
+                     progress: bool = True, target: str = "run") -> dict[str, Any]:
     """Refit the mode classifier of the MHA-JAM or MTP run ``run`` (its ``best.pt``) on the dataset it was
     trained on (``data``: checked by its fingerprint) and write the refit run to ``out``; returns
-    the summary written to ``out/refit.json``."""
+    the summary written to ``out/refit.json``. ``target``: what the classifier learns to name
+    (:data:`REFIT_TARGETS`; ``run``, the run's own L_cl target, by default)."""
     from tqdm import tqdm
 
     _check_args(epochs, lr, batch_size, workers)
+    if target not in REFIT_TARGETS:
+        raise ValueError(f"refit-classifier: --target must be one of {', '.join(REFIT_TARGETS)}, got {target!r}")
     run, out = Path(run), Path(out)
     if out.resolve() == run.resolve():
         raise ValueError(f"refit-classifier: --out {out} is the source run; write the refit run elsewhere")
@@ -121,6 +152,9 @@ def refit_classifier(run: str | os.PathLike, data: str | os.PathLike, out: str |
     if not all(hasattr(model, a) for a in ("mode_classifier", "set_mode_classifier", "classifier_targets")):
         raise ValueError(f"refit-classifier: {run} is a {ck['model_name']!r} run; only MHA-JAM (and its variants) "
                          "and MTP have a mode classifier to refit")
+    if target == "nll" and not isinstance(model, MHAJAM):
+        raise ValueError(f"refit-classifier: --target nll needs a model with Gaussian outputs (MHA-JAM); {run} is a "
+                         f"{ck['model_name']!r} run")
     select = ck["train_config"].get("select_metric", "minADE_5")
     if select not in metric_names():  # before the passes over the data: val_loss has no refit analogue
         raise ValueError(f"refit-classifier: the run's select_metric {select!r} is not one of "
@@ -133,9 +167,10 @@ def refit_classifier(run: str | os.PathLike, data: str | os.PathLike, out: str |
     train_ds = PredictionDataset(data, "train", raster=raster)
     check_same_data(ck["data"], data_identity(train_ds), data)
     val_ds = PredictionDataset(data, "val", raster=raster, verify=False)
-    tr = classifier_features(model, train_ds, workers=workers, device=dev, progress=progress, desc="contexts train")
+    tr = classifier_features(model, train_ds, workers=workers, device=dev, progress=progress, desc="contexts train",
+                             target=target)
     va = classifier_features(model, val_ds, workers=workers, device=dev, keep_traj=True, progress=progress,
-                             desc="contexts val")
+                             desc="contexts val", target=target)
     if not len(tr["z"]) or not len(va["z"]):
         raise ValueError(f"refit-classifier: {data} has an empty train or val split; nothing to fit or select on")
     orig = _val_metrics(va["traj"], va["logits"], va["future"])
@@ -182,10 +217,11 @@ def refit_classifier(run: str | os.PathLike, data: str | os.PathLike, out: str |
 
     head.load_state_dict(kept[2])
     model.set_mode_classifier(head)
+    run_target = getattr(model.config, "best_mode", "ade") if target == "run" else target
     state = {k: v.cpu() for k, v in model.state_dict().items()}
     summary = {"source": str(run), "source_model": ck["model_name"], "data": str(data), "epochs": epochs, "lr": lr,
                "batch_size": batch_size, "seed": seed, "select_metric": select, "kept_epoch": kept[1],
-               "train_instances": n, "val_instances": len(z_va), "target": getattr(model.config, "best_mode", "ade"),
+               "train_instances": n, "val_instances": len(z_va), "target": run_target,
                "dead_units_before": dead, "dead_units_after": _dead_units(head, z_va),
                "hidden_units": int(model.config.hidden),
                "val_before": before,
@@ -193,12 +229,13 @@ def refit_classifier(run: str | os.PathLike, data: str | os.PathLike, out: str |
     new_ck = {k: v for k, v in ck.items() if k not in ("model_state", "optimizer_state")}
     new_ck |= {"model_state": state, "optimizer_state": {},
                "state": {**ck["state"], "refit": {k: summary[k] for k in ("source", "epochs", "lr", "batch_size",
-                                                                          "seed", "kept_epoch", "select_metric")}}}
+                                                                          "seed", "kept_epoch", "select_metric",
+                                                                          "target")}}}
     run_cfg = json.loads((run / "config.json").read_text()) if (run / "config.json").is_file() else {
         k: ck[k] for k in ("model_name", "model_config", "train_config", "data", "device", "world_size", "versions")
         if k in ck}
     run_cfg["refit_classifier"] = {k: summary[k] for k in ("source", "epochs", "lr", "batch_size", "seed",
-                                                           "kept_epoch", "select_metric")}
+                                                           "kept_epoch", "select_metric", "target")}
     _write_run(out, new_ck, run_cfg, history, summary)
     return summary
 

@@ -14,7 +14,9 @@ targets l* of the run's ``train`` split are computed once in eval mode, a freshl
 is trained on them with Adam and a cosine schedule, and the epoch with the best ``val`` select
 metric of the run's training config (minADE_5 by default) is kept; the trained head counts as
 epoch 0, so a refit that never beats it keeps it (``kept_epoch`` 0). The trajectories are untouched:
-only which modes rank first changes. Not the paper's procedure (it trains once, jointly); the
+only which modes rank first changes. ``--target`` (:data:`REFIT_TARGETS`) trains the head to name
+another mode instead: the one of least NLL, average displacement or final displacement, whatever
+the run trained on. Not the paper's procedure (it trains once, jointly); the
 refit run records what it did, and its history is in ``metrics.jsonl``: per epoch the ``val``
 metrics, the ``val`` L_cl and the ``train`` L_cl (on the first as many ``train`` instances as
 ``val`` has).

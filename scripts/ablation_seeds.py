@@ -1,6 +1,8 @@
 """Pool the Table I reports of one ablation trained with several seeds: for each variant and metric,
-every seed's value, the mean and the sample standard deviation, and the variants ranked by mean.
-Writes a Markdown table and a JSON file.
+every seed's value, the mean and the sample standard deviation, and the variants ranked by mean;
+and the first of ``--models`` head to head against each other one, on every Table I metric the
+pooled rows all have (lower is better on each): on how many its mean over the seeds is lower
+(and which it is not), and on how many per seed. Writes a Markdown table and a JSON file.
 
     python scripts/ablation_seeds.py OUT.md OUT.json SEED=REPORT.json [SEED=REPORT.json ...] \
         [--models mha-jam,mha-m,mha-sam,mha-jah]
@@ -23,6 +25,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from training.datagen import _atomic_write_bytes  # noqa: E402
 
 METRICS = ("minADE_1", "minADE_5", "minADE_10", "missrate_5_2", "offroad_rate")
+#: the head-to-head counts run over these (Table I's 11), as far as every pooled row has them
+TABLE1 = ("minADE_1", "minADE_5", "minADE_10", "minADE_15", "minFDE_1", "minFDE_5", "minFDE_10", "minFDE_15",
+          "missrate_5_2", "missrate_10_2", "offroad_rate")
 
 
 def load(specs: list[str]) -> dict[int, dict[str, dict[str, float]]]:
@@ -59,6 +64,24 @@ def pool(seeds: dict[int, dict[str, dict[str, float]]], models: list[str]) -> di
                                 "sd": statistics.stdev(seeds[s][m][k] for s in have)} for k in METRICS}
     for k in METRICS:
         out["ranking"][k] = sorted(models, key=lambda m: out["models"][m][k]["mean"])
+    out["head_to_head"] = head_to_head(seeds, models)
+    return out
+
+
+def head_to_head(seeds: dict[int, dict[str, dict[str, float]]], models: list[str]) -> dict:
+    """``models[0]`` against each other model: over the seeds both have, on every :data:`TABLE1`
+    metric all their rows have, the metrics where its mean is lower ("wins", and "not": the rest)
+    and, per seed, how many it wins there."""
+    first, out = models[0], {"model": models[0], "against": {}}
+    for other in models[1:]:
+        have = [s for s in sorted(seeds) if first in seeds[s] and other in seeds[s]]
+        rows = [seeds[s][m] for s in have for m in (first, other)]
+        ks = [k for k in TABLE1 if all(k in r for r in rows)]
+        mean = {m: {k: statistics.mean(seeds[s][m][k] for s in have) for k in ks} for m in (first, other)}
+        out["against"][other] = {
+            "seeds": have, "metrics": ks, "wins": sum(mean[first][k] < mean[other][k] for k in ks),
+            "not": [k for k in ks if not mean[first][k] < mean[other][k]],
+            "wins_per_seed": {str(s): sum(seeds[s][first][k] < seeds[s][other][k] for k in ks) for s in have}}
     return out
 
 
@@ -73,6 +96,14 @@ def markdown(p: dict) -> str:
         lines.append(f"| {m} | {n} | " + " | ".join(cells) + " |")
     lines += ["", "Ranked by mean, best first:", ""]
     lines += [f"- {k}: " + ", ".join(r) for k, r in p["ranking"].items()]
+    h = p["head_to_head"]
+    if h["against"]:
+        lines += ["", f"{h['model']} head to head (lower is better on every metric):", "",
+                  f"| {h['model']} against | better on the means | per seed |", "|---|---|---|"]
+        for other, d in h["against"].items():
+            lost = f" (not {', '.join(d['not'])})" if d["not"] else ""
+            per = ", ".join(f"{v}" for v in d["wins_per_seed"].values())
+            lines.append(f"| {other} | {d['wins']} of {len(d['metrics'])}{lost} | {per} |")
     return "\n".join(lines) + "\n"
 
 

@@ -35,6 +35,21 @@ def test_ablation_seeds_pools_seeds_split_over_reports(tmp_path):
     assert p["models"]["mha-m"]["minADE_5"]["mean"] == pytest.approx(1.25)
     assert p["ranking"]["minADE_5"] == ["mha-m", "mha-jam"]  # by mean, not the order given
     assert "| mha-jam | 2 |" in s.markdown(p)
+    # head to head on the five metrics these rows have: means 1.5 against 1.25 on each
+    h = p["head_to_head"]["against"]["mha-m"]
+    assert h["metrics"] == ["minADE_1", "minADE_5", "minADE_10", "missrate_5_2", "offroad_rate"]
+    assert h["wins"] == 0 and len(h["not"]) == 5 and h["wins_per_seed"] == {"0": 5, "1": 0}
+    assert "| mha-m | 0 of 5 (not minADE_1" in s.markdown(p)
+
+
+def test_ablation_seeds_head_to_head_counts_every_table1_metric():
+    s = _script("ablation_seeds")
+    full = dict.fromkeys(s.TABLE1, 1.0)
+    seeds = {0: {"a": full, "b": full | {"minFDE_5": 0.5}}, 1: {"a": full | {"offroad_rate": 0.5}, "b": full}}
+    h = s.head_to_head(seeds, ["a", "b"])["against"]["b"]
+    assert h["metrics"] == list(s.TABLE1) and h["seeds"] == [0, 1]
+    assert h["wins"] == 1 and h["wins_per_seed"] == {"0": 0, "1": 1}  # ties are not wins
+    assert "minFDE_5" in h["not"] and "offroad_rate" not in h["not"]
 
 
 def test_ablation_seeds_errors_name_the_input(tmp_path):

@@ -70,6 +70,12 @@ train_and_refit or05 mha-jam-offroad "${SCALED[@]}" --set model.classifier_norm=
 # and its second seed (classifier-norm/offroad-lambda05/seed1)
 train_and_refit or05-s1 mha-jam-offroad "${SCALED[@]}" --set model.classifier_norm=batch --set model.offroad_weight=0.5 \
   --set seed=1
+# its classifier refit to name the mode of least average displacement (classifier-norm/offroad-lambda05/seed1-rerun,
+# which came from a second training of this command on another machine: training is not reproducible across CPUs)
+if [ ! -f "$RUNS/or05-s1-refit-ade/best.pt" ]; then
+  .venv/bin/jam refit-classifier --run "$RUNS/or05-s1" --data "$DATA" --out "$RUNS/or05-s1-refit-ade" --target ade \
+    --device "$DEVICE"
+fi
 MODELS=cv,oracle,mha-jam,mha-jam-offroad,mha-jam-mlp,mha-jam-offroad-mlp,mtp,multipath,covernet
 .venv/bin/jam evaluate --data "$DATA" --split test --models "$MODELS" \
   --runs "$RUNS" --device "$DEVICE" --out "$OUT"
@@ -91,6 +97,7 @@ eval_both "$OUT/classifier-norm" "cv,$RUNS/mha-jam-scaled-bn,$RUNS/mha-jam-scale
 eval_both "$OUT/classifier-norm/offroad" "cv,$RUNS/mha-jam-offroad-scaled-bn,$RUNS/mha-jam-offroad-scaled-bn-refit"
 eval_both "$OUT/classifier-norm/offroad-lambda05" "cv,$RUNS/or05,$RUNS/or05-refit"
 eval_both "$OUT/classifier-norm/offroad-lambda05/seed1" "cv,$RUNS/or05-s1,$RUNS/or05-s1-refit"
+eval_both "$OUT/classifier-norm/offroad-lambda05/seed1-rerun" "cv,$RUNS/or05-s1,$RUNS/or05-s1-refit,$RUNS/or05-s1-refit-ade"
 cp "$RUNS/mha-jam-default/metrics.jsonl" "$OUT/default20/train_mha-jam.jsonl"
 cp "$RUNS/mha-jam-offroad-default/metrics.jsonl" "$OUT/default20/train_mha-jam-offroad.jsonl"
 cp "$RUNS/mtp-default/metrics.jsonl" "$OUT/default20/train_mtp.jsonl"

@@ -17,7 +17,7 @@ import math
 import torch
 import torch.nn.functional as F
 
-__all__ = ["gaussian_params", "bivariate_nll", "offroad_distance", "best_mode_losses", "BEST_MODES"]
+__all__ = ["gaussian_params", "bivariate_nll", "offroad_distance", "best_mode_losses", "closest_mode", "BEST_MODES"]
 
 _LOG_2PI = math.log(2.0 * math.pi)
 
@@ -77,6 +77,17 @@ def offroad_distance(points: torch.Tensor, distance: torch.Tensor, ahead_m: floa
 BEST_MODES = ("nll", "ade", "fde")
 
 
+def closest_mode(traj: torch.Tensor, future: torch.Tensor, by: str = "ade") -> torch.Tensor:
+    """[B] the mode of ``traj`` [B, L, F, 2] closest to ``future`` [B, F, 2]: on average over the
+    horizon (``ade``) or at its last step (``fde``); ties take the lowest index. No gradient."""
+    d = (traj.detach() - future[:, None].to(traj.dtype)).norm(dim=-1)  # [B, L, F]
+    if by == "ade":
+        return d.mean(-1).argmin(1)
+    if by == "fde":
+        return d[..., -1].argmin(1)
+    raise ValueError(f"closest_mode: by must be 'ade' or 'fde', got {by!r}")
+
+
 def best_mode_losses(gauss: torch.Tensor, logits: torch.Tensor, future: torch.Tensor, unit_sigma: bool = False,
                      select: str = "nll") -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """``gauss`` [B, L, F, 5], ``logits`` [B, L], ``future`` [B, F, 2] -> (L_reg, L_cl, best [B]):
@@ -99,10 +110,8 @@ def best_mode_losses(gauss: torch.Tensor, logits: torch.Tensor, future: torch.Te
         nll = bivariate_nll(gauss, y).sum(-1)  # [B, L]
     if select == "nll":
         best = nll.detach().argmin(1)
-    elif select == "ade":
-        best = (y - gauss[..., :2]).detach().norm(dim=-1).mean(-1).argmin(1)
-    elif select == "fde":
-        best = (y[:, :, -1] - gauss[:, :, -1, :2]).detach().norm(dim=-1).argmin(1)
+    elif select in ("ade", "fde"):
+        best = closest_mode(gauss[..., :2], future, select)
     else:
         raise ValueError(f"best_mode_losses: select must be one of {', '.join(BEST_MODES)}, got {select!r}")
     reg = nll.gather(1, best[:, None]).mean()

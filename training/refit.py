@@ -48,7 +48,7 @@ from typing import Any
 import torch
 import torch.nn.functional as F
 
-from predictor.losses import best_mode_losses
+from predictor.losses import best_mode_losses, closest_mode
 from predictor.metrics import topk_metrics
 from predictor.mha_jam import MHAJAM
 
@@ -77,11 +77,8 @@ def mode_targets(model: torch.nn.Module, out: dict[str, torch.Tensor], batch: di
             raise ValueError(f"refit-classifier: --target nll needs a model with Gaussian outputs (MHA-JAM); "
                              f"{getattr(model, 'name', type(model).__name__)!r} predicts none")
         return best_mode_losses(out["gauss"].float(), out["logits"].float(), future, select="nll")[2]
-    d = (out["traj"].detach().float() - future[:, None]).norm(dim=-1)  # [B, L, F]
-    if target == "ade":
-        return d.mean(-1).argmin(1)
-    if target == "fde":
-        return d[..., -1].argmin(1)
+    if target in ("ade", "fde"):
+        return closest_mode(out["traj"].float(), future, target)
     raise ValueError(f"refit-classifier: --target must be one of {', '.join(REFIT_TARGETS)}, got {target!r}")
 
 

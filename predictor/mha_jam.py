@@ -252,10 +252,12 @@ class MHAJAMConfig(ConfigBase):
     :data:`SCENE_CHANNELS` channels (drivable, lane direction, crosswalk, sidewalk and the two
     signal layers); the agents then reach the model only through the social tensor, and MHA-M sees
     no agent at all, as the paper's cue ablation means it to. Every committed result was trained
-    with ``all`` except ``results/nuscenes/ablation-{2,4}epochs-scene``: at 2 epochs ``scene``
-    widened MHA-JAM's minADE_5 lead over MHA-M from 0.04 to 0.12 m but left the number of metrics
-    it leads on unchanged; at 4 epochs MHA-M, without any agent, led on 9 of 11. The default stays
-    ``all``."""
+    with ``all`` except the ablation pages with ``scene`` in their names
+    (``results/nuscenes/ablation-*-scene*``: 2, 4 and 8 epochs, the 4-epoch ones also with scaled
+    states and ``classifier_norm``, their heads sweeps included) and the 4-epoch runs of
+    ``results/nuscenes/agents/query-init-4epochs/``: at 2 epochs ``scene`` widened MHA-JAM's
+    minADE_5 lead over MHA-M from 0.04 to 0.12 m but left the number of metrics it leads on
+    unchanged; at 4 epochs MHA-M, without any agent, led on 9 of 11. The default stays ``all``."""
 
     _nested: ClassVar[dict[str, type]] = {"backbone": BackboneConfig}
     #: fields each registered variant fixes (name -> value); this class is mha-jam's config, the

@@ -24,7 +24,10 @@ MTP, MHA-JAM mlp, MHA-JAM, ...), so their ratios are side by side even on a nois
   given one row in 16 (MHA-JAM's training loss reaches the best of its 16 modes only). Where bf16
   autocast is on, the same training call under autocast: ``decoder_sparse_autocast_train_ms_512_rows``
   (autocast's fused LSTM forward, the rows with a gradient recomputed in float32: the model's path)
-  and ``decoder_fused_autocast_train_ms_512_rows`` (every row back-propagated through the bf16 LSTM).
+  and ``decoder_fused_autocast_train_ms_512_rows`` (every row back-propagated through the bf16 LSTM);
+  and without gradients at 256 rows ``decoder_fused_autocast_infer_ms_256_rows`` (autocast's fused
+  LSTM: the model's inference path there) and ``decoder_const_autocast_infer_ms_256_rows`` (the
+  constant-input loop run under autocast, its matmuls and gates in bf16; the model does not take it).
 * paper: MHA-JAM's paper config (500x500 raster at 0.1 m/px, resized to 224x224, ResNet-50 cut
   after conv3_x: 28x28x512) vs MTP on the same trunk fed 224x224 directly (MTP has no resize; the
   resize is MHA-JAM's cost, counted in its figure).
@@ -47,7 +50,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
 import torch  # noqa: E402
 
-from predictor.const_lstm import const_input_lstm  # noqa: E402
+from predictor.const_lstm import _run, const_input_lstm  # noqa: E402
 from predictor.mha_jam import probe_bf16  # noqa: E402
 from predictor.registry import build_model  # noqa: E402
 from training.config import TrainConfig  # noqa: E402
@@ -149,7 +152,9 @@ def decoder_ms(rows: int, train: bool, blocks: int, steps: int, bf16: bool = Fal
     ``fused`` (nn.LSTM) and, training, ``sparse`` (const_input_lstm with ``sparse_rows``, the
     gradient on one row in 16: the best of L = 16 modes, as MHA-JAM's training loss); training with
     ``bf16``, also ``fused_autocast`` and ``sparse_autocast``, the two under bf16 autocast (the
-    decoder's path there since 2026-12-24, and the one before it)."""
+    decoder's path there since 2026-12-24, and the one before it); without gradients with ``bf16``,
+    ``fused_autocast`` (the model's path under autocast) and ``const_autocast`` (the constant-input
+    loop under autocast)."""
     torch.manual_seed(0)
     lstm = torch.nn.LSTM(128, 128, batch_first=True)
     w = (lstm.weight_ih_l0, lstm.weight_hh_l0, lstm.bias_ih_l0, lstm.bias_hh_l0)
@@ -170,6 +175,16 @@ def decoder_ms(rows: int, train: bool, blocks: int, steps: int, bf16: bool = Fal
         calls[k] = call
     if train:
         calls["sparse"] = lambda: (const_input_lstm(z, *w, 12, sparse_rows=True) * g_best).sum().backward()
+    if not train and bf16:
+        def autocast_nograd(fn):
+            def call():
+                with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
+                    fn()
+            return call
+        # the model's inference path under autocast (const_input_lstm hands it to autocast's fused LSTM), and
+        # the constant-input loop itself run under autocast (its matmuls and gates in bf16), which it does not take
+        calls["fused_autocast"] = autocast_nograd(fns["const"])
+        calls["const_autocast"] = autocast_nograd(lambda: _run(z, w[0], w[1], w[2] + w[3], 12, keep=False))
     if train and bf16:
         def autocast(fn):
             def call():
@@ -231,7 +246,9 @@ def main() -> None:
     if bf16:
         print(f"  under bf16 autocast, train 512 rows, gradient on 32: row-sparse "
               f"{res['decoder_sparse_autocast_train_ms_512_rows']:.1f} ms (the model's path), "
-              f"fused nn.LSTM {res['decoder_fused_autocast_train_ms_512_rows']:.1f}")
+              f"fused nn.LSTM {res['decoder_fused_autocast_train_ms_512_rows']:.1f}; no-grad 256 rows: fused "
+              f"{res['decoder_fused_autocast_infer_ms_256_rows']:.1f} ms (the model's path), constant-input loop "
+              f"{res['decoder_const_autocast_infer_ms_256_rows']:.1f}")
     if args.no_paper:
         res["paper_train_samples_per_second"] = res["mtp_paper_train_samples_per_second"] = None
     else:

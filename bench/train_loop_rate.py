@@ -1,13 +1,15 @@
 """MHA-JAM's and MTP's training rate inside ``jam train`` beside the synthetic-batch rate of
 ``bench/predictor_throughput.py``, measured in the same run. Last line: JSON.
 
-    python bench/train_loop_rate.py [--data DIR] [--batches 100] [--rounds 3] [--threads 2]
+    python bench/train_loop_rate.py [--data DIR] [--batches 100] [--rounds 3] [--threads 2] [--workers N]
 
 Each model is measured in its own subprocess (so no model's figures depend on the models timed
 before it in the same process), in ``--rounds`` rounds; in each round every model in turn runs a
 block of the synthetic bench (``predictor_throughput.py``'s batch and step) and then one ``jam
 train`` epoch of ``--batches`` batches through :func:`training.train.train` (the real loader with
-its 2 workers, channels_last, the training step, its progress bar off) with the ``default`` config.
+``--workers`` worker processes, by default the config's ``num_workers=auto`` (0 on a 2-core CPU:
+:func:`training.distributed.loader_workers`), 0 to load in the training process;
+channels_last, the training step, its progress bar off) with the ``default`` config.
 The loop's figure is ``train_samples_per_second`` of that epoch in its ``metrics.jsonl`` (the
 training phase only: validation is one batch and not counted). Rates are medians over rounds and
 ratios medians of the per-round ratios, so a slow spell of this shared machine (its speed was seen
@@ -48,12 +50,14 @@ from training.train import train  # noqa: E402
 MODELS = {"mha-jam": ("mha-jam", {}), "mha-jam-mlp": ("mha-jam", MLP_DECODER), "mtp": ("mtp", {})}
 
 
-def measure(name: str, data: str, batches: int, blocks: int, bf16: bool, tmp: Path) -> dict[str, float]:
+def measure(name: str, data: str, batches: int, blocks: int, bf16: bool, tmp: Path,
+            workers: int | None = None) -> dict[str, float]:
     """One round for one model: a bench block, then one loop epoch (samples/s of each)."""
     model, over = MODELS[name]
     bench = _median_rate(train_step(model, over, synthetic_batch(32, 100, 100), bf16), 32, blocks, 3)
+    extra = {} if workers is None else {"num_workers": workers}
     cfg = train_config("default", model, epochs=1, max_train_batches=batches, max_val_batches=1, bf16=bf16,
-                       model=over)
+                       model=over, **extra)
     train(data, model, cfg, tmp / name, progress=False)
     rec = json.loads((tmp / name / "metrics.jsonl").read_text().splitlines()[-1])
     return {"loop": float(rec["train_samples_per_second"]), "bench": bench}
@@ -66,6 +70,7 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=3, help="rounds of (bench block, loop epoch) per model")
     ap.add_argument("--blocks", type=int, default=3, help="synthetic bench: blocks of 3 steps per round")
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--workers", type=int, help="loader worker processes (default: the config's auto; 0: in-process)")
     ap.add_argument("--only", choices=sorted(MODELS), help=argparse.SUPPRESS)  # the per-model subprocess
     ap.add_argument("--bf16", choices=("0", "1"), help=argparse.SUPPRESS)
     args = ap.parse_args()
@@ -74,11 +79,14 @@ def main() -> None:
         raise SystemExit(f"--batches must be at least 10, got {args.batches}")
     if args.rounds < 1:
         raise SystemExit(f"--rounds must be at least 1, got {args.rounds}")
+    if args.workers is not None and args.workers < 0:
+        raise SystemExit(f"--workers must be at least 0, got {args.workers}")
     torch.set_num_threads(args.threads)
     tmp = Path(tempfile.mkdtemp(prefix="jam-loop-"))
     try:
         if args.only:
-            print(json.dumps(measure(args.only, args.data, args.batches, args.blocks, args.bf16 == "1", tmp)))
+            print(json.dumps(measure(args.only, args.data, args.batches, args.blocks, args.bf16 == "1", tmp,
+                                     args.workers)))
             return
         bf16 = bool(probe_bf16()["use_bf16"])  # one decision for the loop and the bench, as the issue asks
         data = args.data
@@ -90,7 +98,7 @@ def main() -> None:
             for name in MODELS:
                 cmd = [sys.executable, __file__, "--only", name, "--data", str(data), "--batches", str(args.batches),
                        "--blocks", str(args.blocks), "--threads", str(args.threads),
-                       "--bf16", str(int(bf16))]
+                       "--bf16", str(int(bf16))] + ([] if args.workers is None else ["--workers", str(args.workers)])
                 proc = subprocess.run(cmd, capture_output=True, text=True)
                 if proc.returncode != 0:
                     raise SystemExit(f"{name}: the measuring subprocess failed:\n{proc.stderr[-3000:]}")

@@ -4,10 +4,11 @@ Last line: JSON.
     python bench/train_throughput.py [--data DIR] [--steps 60] [--models mtp,multipath,covernet]
 
 Each model trains with its default config (``jam train --config default``: batch 32, Adam, 0.5 m/px
-rasters) on the train split read through the real loader (DataLoader, 2 workers, rasters rebuilt on
-the fly), exactly as ``training.train`` runs it: batch to device, forward, loss, backward, clipping,
-step. The figure is the median of blocks of ``--steps // 3`` steps after a warm-up. The same models
-are also timed on one fixed in-memory batch (no loader) to show what the loader costs. Without
+rasters) on the train split read through the real loader (DataLoader with ``jam train``'s workers,
+``num_workers=auto``: :func:`training.distributed.loader_workers`; rasters rebuilt on the fly),
+exactly as ``training.train`` runs it: batch to device, forward, loss, backward, clipping, step.
+The figure is the median of blocks of ``--steps // 3`` steps after a warm-up. The same models are
+also timed on one fixed in-memory batch (no loader) to show what the loader costs. Without
 ``--data`` the ``default`` preset is generated into a temporary folder.
 """
 
@@ -30,6 +31,7 @@ import torch  # noqa: E402
 from predictor.registry import build_model  # noqa: E402
 from training.datagen import generate, preset_config  # noqa: E402
 from training.dataset import PredictionDataset, collate  # noqa: E402
+from training.distributed import loader_workers  # noqa: E402
 from training.malloc import tune_malloc  # noqa: E402
 from training.train import _to, train_config  # noqa: E402
 
@@ -52,9 +54,10 @@ def rate(name: str, ds: PredictionDataset, steps: int, loader: bool) -> float:
     model.to(memory_format=torch.channels_last).train()
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     dev = torch.device("cpu")
-    dl = torch.utils.data.DataLoader(ds, batch_size=cfg.batch_size, shuffle=True, num_workers=cfg.num_workers,
+    workers = loader_workers(cfg.num_workers, dev)[0]  # as jam train chooses them
+    dl = torch.utils.data.DataLoader(ds, batch_size=cfg.batch_size, shuffle=True, num_workers=workers,
                                      collate_fn=collate, generator=torch.Generator().manual_seed(0),
-                                     persistent_workers=True)
+                                     persistent_workers=workers > 0)
     it = iter(dl)
     fixed = _to(next(it), dev, True)
     for _ in range(3):  # warm-up: workers started, allocator and kernels warm
@@ -85,11 +88,12 @@ def main() -> None:
         if not args.data:
             generate(preset_config("default"), root, workers=2, progress=True)
         ds = PredictionDataset(root, "train")
-        res = {"threads": torch.get_num_threads(), "batch_size": 32}
+        workers = loader_workers(train_config("default").num_workers, torch.device("cpu"))[0]
+        res = {"threads": torch.get_num_threads(), "batch_size": 32, "loader_workers": workers}
         for name in args.models.split(","):
             r_loader = rate(name, ds, args.steps, loader=True)
             r_fixed = rate(name, ds, args.steps, loader=False)
-            print(f"{name}: {r_loader:.0f} samples/s through the loader (2 workers), "
+            print(f"{name}: {r_loader:.0f} samples/s through the loader ({workers} workers), "
                   f"{r_fixed:.0f} samples/s on a fixed in-memory batch")
             res[f"{name}_train_samples_per_second"] = r_loader
             res[f"{name}_train_samples_per_second_fixed_batch"] = r_fixed

@@ -593,6 +593,45 @@ def test_train_says_which_precision_its_forward_pass_runs_in_and_why(data, tmp_p
     assert json.loads((tmp_path / "b" / "config.json").read_text())["bf16"] is True
 
 
+def test_loader_workers_auto_uses_only_the_cores_the_compute_threads_leave(monkeypatch):
+    import training.distributed as D
+
+    cpu, cuda = torch.device("cpu"), torch.device("cuda")
+    assert D.loader_workers(3, cpu) == (3, "num_workers=3 set")  # a number is the user's, on any device
+    assert D.loader_workers(0, cuda)[0] == 0
+    assert D.loader_workers("auto", cuda)[0] == 2
+    monkeypatch.delenv("LOCAL_WORLD_SIZE", raising=False)
+    for cores, threads, world, want in ((2, 2, None, 0), (3, 2, None, 1), (8, 2, None, 2), (16, 16, None, 0),
+                                        (2, 1, 2, 0), (4, 1, 2, 2), (1, 1, None, 0)):
+        monkeypatch.setattr(D, "usable_cores", lambda cores=cores: cores)
+        monkeypatch.setattr(torch, "get_num_threads", lambda threads=threads: threads)
+        n, why = D.loader_workers("auto", cpu, world)
+        assert n == want, (cores, threads, world)
+        assert why.startswith(f"num_workers=auto: {cores} cores") and "--set num_workers=N overrides" in why
+    monkeypatch.setattr(D, "usable_cores", lambda: 4)
+    monkeypatch.setattr(torch, "get_num_threads", lambda: 1)
+    monkeypatch.setenv("LOCAL_WORLD_SIZE", "4")  # torchrun: 4 processes of 1 thread take the 4 cores
+    assert D.loader_workers("auto", cpu)[0] == 0
+
+
+def test_num_workers_is_auto_by_default_and_a_bad_value_names_the_field():
+    assert train_config("default").num_workers == "auto"
+    assert train_config("default", num_workers=0).num_workers == 0
+    for bad in ("two", -1, True, 1.5):
+        with pytest.raises(ValueError, match=r"TrainConfig.num_workers.*integer >= 0 or \"auto\""):
+            train_config("default", num_workers=bad)
+
+
+def test_train_says_how_many_loader_workers_it_uses_and_records_them(data, tmp_path, monkeypatch, capsys):
+    import training.distributed as D
+
+    monkeypatch.setattr(D, "usable_cores", lambda: torch.get_num_threads())  # no core to spare: in-process
+    train(data, "covernet", _cfg(epochs=1, bf16=False, num_workers="auto"), tmp_path / "a")
+    out = capsys.readouterr().out
+    assert f"; 0 loader workers (num_workers=auto: {torch.get_num_threads()} cores" in out
+    assert json.loads((tmp_path / "a" / "config.json").read_text())["num_workers"] == 0
+
+
 def test_ablate_trains_every_variant_and_head_count_resumes_and_reports(data, tmp_path, monkeypatch):
     import training.ablate as A
     import training.train as T

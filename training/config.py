@@ -51,8 +51,16 @@ class TrainConfig(ConfigBase):
     select_metric: str = "minADE_5"
     """Validation metric (lower is better) that picks ``best.pt``: ``val_loss`` or minADE/minFDE/missrate at
     k in 1, 5, 10, 15 (e.g. ``minFDE_1``, ``missrate_5_2``)."""
-    num_workers: int = 2
-    """DataLoader worker processes per training process (0: load in the main process)."""
+    num_workers: int | str = "auto"
+    """DataLoader worker processes per training process (0: load in the main process), or "auto":
+    2 on CUDA; on a CPU, as many as there are cores left over by this machine's training processes'
+    compute threads, at most 2, and 0 (loading in the training process) when none is left
+    (:func:`training.distributed.loader_workers`). Why: workers on the cores the step's threads use
+    preempt one of those threads, and the whole step waits for it. On the 2-core AMD EPYC of
+    2026-12-25 (``python bench/train_loop_rate.py --workers 2`` and ``--workers 0``, alternating, two
+    runs each), loading in the training process trained MHA-JAM at 441-466 samples/s against 318
+    with 2 workers, and MTP at 538-560 against 494-506. The loss and the checkpoints do not depend
+    on it."""
     raster: dict = field(default_factory=dict)
     """RasterConfig fields merged over the dataset's raster config (e.g. ``{"meters_per_pixel": 0.1}``
     keeps the dataset's extents)."""
@@ -79,8 +87,11 @@ class TrainConfig(ConfigBase):
             RasterConfig.from_dict(self.raster)  # validate now, not at the first batch
         for n in ("epochs", "batch_size", "step_epochs", "log_every"):
             self._int_range(n, 1)
-        for n in ("warmup_steps", "patience", "num_workers", "max_train_batches", "max_val_batches", "seed"):
+        for n in ("warmup_steps", "patience", "max_train_batches", "max_val_batches", "seed"):
             self._int_range(n, 0)
+        nw = self.num_workers
+        if nw != "auto" and (not isinstance(nw, int) or isinstance(nw, bool) or nw < 0):
+            fail(cn, "num_workers", f"must be an integer >= 0 or \"auto\", got {nw!r}")
         self._positive("lr")
         self._nonneg("weight_decay", "grad_clip")
         if self.schedule not in _SCHEDULES:

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import torch
 
-__all__ = ["Dist", "finish_distributed", "init_distributed", "resolve_device"]
+__all__ = ["Dist", "finish_distributed", "init_distributed", "loader_workers", "resolve_device"]
 
 #: whether this process's group was created by :func:`init_distributed` (then it is ours to end)
 _OWN_GROUP = False
@@ -118,3 +118,32 @@ def bf16_choice(setting: bool | str, dev: torch.device) -> tuple[bool, str]:
     p = probe_bf16()
     return bool(p["use_bf16"]), (f"bf16=auto: measured bf16 matmul {p['bf16_gflops']:.0f} against fp32 "
                                  f"{p['fp32_gflops']:.0f} GFLOP/s; --set bf16=false or true overrides")
+
+
+def usable_cores() -> int:
+    """The CPU cores this process may run on (its affinity mask where the OS has one)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
+
+
+def loader_workers(setting: int | str, dev: torch.device, local_world: int | None = None) -> tuple[int, str]:
+    """DataLoader worker processes for ``TrainConfig.num_workers`` and why, in words: ``setting``
+    when it is a number; for ``"auto"``, 2 on CUDA (the step does not run on the cores), and on a
+    CPU the cores left over by the ``local_world`` training processes on this machine (torchrun's
+    ``LOCAL_WORLD_SIZE``, else 1) at ``torch.get_num_threads()`` compute threads each, at most 2,
+    so 0 (load in the training process) when the threads take every core: a worker on a core the
+    step's threads use preempts one of them, and the step waits for the slowest thread."""
+    if setting != "auto":
+        return int(setting), f"num_workers={setting} set"
+    if dev.type != "cpu":
+        return 2, f"num_workers=auto: 2 on {dev.type}"
+    if local_world is None:
+        local_world = int(os.environ.get("LOCAL_WORLD_SIZE", "1"))
+    cores, threads = usable_cores(), torch.get_num_threads()
+    spare = cores - max(1, local_world) * threads
+    n = max(0, min(2, spare))
+    procs = f"{local_world} processes x {threads}" if local_world > 1 else f"{threads}"
+    return n, (f"num_workers=auto: {cores} cores, {procs} compute threads, {max(spare, 0)} spare; "
+               f"--set num_workers=N overrides")

@@ -58,7 +58,7 @@ from .checkpoint import (
 from .config import TRAIN_PRESETS, VAL_KS, TrainConfig, deep_merge, metric_names, train_config
 from .datagen import _atomic_write_bytes, load_manifest
 from .dataset import PredictionDataset, collate
-from .distributed import Dist, bf16_choice, init_distributed, resolve_device
+from .distributed import Dist, bf16_choice, init_distributed, loader_workers, resolve_device
 
 __all__ = ["train", "TrainConfig", "TRAIN_PRESETS", "train_config", "load_checkpoint", "load_run", "CheckpointError",
            "CHECKPOINT_FORMAT", "VAL_KS", "RESUMABLE_CHANGES", "dataset_fingerprint", "resolve_device",
@@ -237,9 +237,10 @@ def train(data: str | os.PathLike, model_name: str, config: TrainConfig, out: st
                                                   seed=config.seed, drop_last=False)
     # the loaders draw their worker seeds from their own generator, so the global torch RNG (saved in the
     # checkpoint) advances the same whatever num_workers is: a resume may change it
-    loader_kw = {"num_workers": config.num_workers, "collate_fn": collate, "pin_memory": dev.type == "cuda",
+    workers, workers_why = loader_workers(config.num_workers, dev)
+    loader_kw = {"num_workers": workers, "collate_fn": collate, "pin_memory": dev.type == "cuda",
                  "generator": torch.Generator().manual_seed(config.seed),
-                 "persistent_workers": config.num_workers > 0}
+                 "persistent_workers": workers > 0}
     train_dl = torch.utils.data.DataLoader(train_ds, batch_size=config.batch_size, sampler=sampler, **loader_kw)
     val_idx = list(range(dist.rank, len(val_ds), dist.world))
     val_dl = torch.utils.data.DataLoader(torch.utils.data.Subset(val_ds, val_idx), batch_size=config.batch_size,
@@ -247,7 +248,8 @@ def train(data: str | os.PathLike, model_name: str, config: TrainConfig, out: st
     steps_per_epoch = min(len(train_dl), config.max_train_batches or len(train_dl))
 
     run_cfg = {"model_name": model_name, "model_config": mcfg.to_dict(), "train_config": config.to_dict(),
-               "data": ident, "device": str(dev), "world_size": dist.world, "bf16": bf16, "versions": versions()}
+               "data": ident, "device": str(dev), "world_size": dist.world, "bf16": bf16, "num_workers": workers,
+               "versions": versions()}
     writer = None
     if dist.main:
         out.mkdir(parents=True, exist_ok=True)
@@ -256,7 +258,8 @@ def train(data: str | os.PathLike, model_name: str, config: TrainConfig, out: st
 
         writer = SummaryWriter(str(out / "tb"), purge_step=state["step"] + 1 if ck is not None else None)
     if progress and dist.main:
-        tqdm.write(f"{model_name}: forward pass in {'bf16 autocast' if bf16 else 'float32'} on {dev} ({bf16_why})")
+        tqdm.write(f"{model_name}: forward pass in {'bf16 autocast' if bf16 else 'float32'} on {dev} ({bf16_why}); "
+                   f"{workers} loader workers ({workers_why})")
 
     def amp():
         return _autocast(dev, bf16)

@@ -70,12 +70,19 @@ train_and_refit or05 mha-jam-offroad "${SCALED[@]}" --set model.classifier_norm=
 # and its second seed (classifier-norm/offroad-lambda05/seed1)
 train_and_refit or05-s1 mha-jam-offroad "${SCALED[@]}" --set model.classifier_norm=batch --set model.offroad_weight=0.5 \
   --set seed=1
-# its classifier refit to name the mode of least average displacement (classifier-norm/offroad-lambda05/seed1-rerun,
-# which came from a second training of this command on another machine: training is not reproducible across CPUs)
-if [ ! -f "$RUNS/or05-s1-refit-ade/best.pt" ]; then
-  .venv/bin/jam refit-classifier --run "$RUNS/or05-s1" --data "$DATA" --out "$RUNS/or05-s1-refit-ade" --target ade \
-    --device "$DEVICE"
-fi
+# refit RUN's classifier to name the mode of least average displacement into RUN-refit-ade unless that has finished
+refit_ade() {
+  if [ ! -f "$RUNS/$1-refit-ade/best.pt" ]; then
+    .venv/bin/jam refit-classifier --run "$RUNS/$1" --data "$DATA" --out "$RUNS/$1-refit-ade" --target ade --device "$DEVICE"
+  fi
+}
+# seed 1's classifier refit that way (classifier-norm/offroad-lambda05/seed1-rerun, which came from a second training of
+# this command on another machine: training is not reproducible across CPUs)
+refit_ade or05-s1
+# a third seed, refit both ways (classifier-norm/offroad-lambda05/seed2)
+train_and_refit or05-s2 mha-jam-offroad "${SCALED[@]}" --set model.classifier_norm=batch --set model.offroad_weight=0.5 \
+  --set seed=2
+refit_ade or05-s2
 MODELS=cv,oracle,mha-jam,mha-jam-offroad,mha-jam-mlp,mha-jam-offroad-mlp,mtp,multipath,covernet
 .venv/bin/jam evaluate --data "$DATA" --split test --models "$MODELS" \
   --runs "$RUNS" --device "$DEVICE" --out "$OUT"
@@ -98,6 +105,7 @@ eval_both "$OUT/classifier-norm/offroad" "cv,$RUNS/mha-jam-offroad-scaled-bn,$RU
 eval_both "$OUT/classifier-norm/offroad-lambda05" "cv,$RUNS/or05,$RUNS/or05-refit"
 eval_both "$OUT/classifier-norm/offroad-lambda05/seed1" "cv,$RUNS/or05-s1,$RUNS/or05-s1-refit"
 eval_both "$OUT/classifier-norm/offroad-lambda05/seed1-rerun" "cv,$RUNS/or05-s1,$RUNS/or05-s1-refit,$RUNS/or05-s1-refit-ade"
+eval_both "$OUT/classifier-norm/offroad-lambda05/seed2" "cv,$RUNS/or05-s2,$RUNS/or05-s2-refit,$RUNS/or05-s2-refit-ade"
 cp "$RUNS/mha-jam-default/metrics.jsonl" "$OUT/default20/train_mha-jam.jsonl"
 cp "$RUNS/mha-jam-offroad-default/metrics.jsonl" "$OUT/default20/train_mha-jam-offroad.jsonl"
 cp "$RUNS/mtp-default/metrics.jsonl" "$OUT/default20/train_mtp.jsonl"
@@ -110,6 +118,15 @@ for pair in "mha-jam-scaled-bn:classifier-norm:mha-jam" "mha-jam-offroad-scaled-
   mkdir -p "$OUT/$page/refit"
   cp "$RUNS/$run/metrics.jsonl" "$OUT/$page/train_$model.jsonl"
   cp "$RUNS/$run-refit/refit.json" "$RUNS/$run-refit/metrics.jsonl" "$OUT/$page/refit/"
+done
+# the pages with both refits (refit-run/: the run's own target, refit-ade/: --target ade)
+for pair in "or05-s1:seed1-rerun" "or05-s2:seed2"; do
+  IFS=: read -r run page <<< "$pair"
+  page="$OUT/classifier-norm/offroad-lambda05/$page"
+  mkdir -p "$page/refit-run" "$page/refit-ade"
+  cp "$RUNS/$run/metrics.jsonl" "$page/train_mha-jam-offroad.jsonl"
+  cp "$RUNS/$run-refit/refit.json" "$RUNS/$run-refit/metrics.jsonl" "$page/refit-run/"
+  cp "$RUNS/$run-refit-ade/refit.json" "$RUNS/$run-refit-ade/metrics.jsonl" "$page/refit-ade/"
 done
 for m in mha-jam mha-jam-offroad mha-jam-mlp mha-jam-offroad-mlp mtp multipath covernet; do cp "$RUNS/$m/metrics.jsonl" "$OUT/train_$m.jsonl"; done
 .venv/bin/jam visualize --run "$RUNS/mha-jam" --data "$DATA" --out "$OUT/attention" --max-instances 2000

@@ -1,9 +1,9 @@
 #!/usr/bin/env bash
 # Reproduce results/nuscenes: MHA-JAM and the paper's baselines on the nuscenes preset (32,186 / 8,560 / 9,041
 # instances), Table I on test and on test_unseen (layouts never seen in training).
-# About 15.5 hours on 2 idle CPU cores (each MHA-JAM ~1 hour, ~45 min with the mlp decoder; the 12-epoch pair ~1.5 hours, the
+# About 16.5 hours on 2 idle CPU cores (each MHA-JAM ~1 hour, ~45 min with the mlp decoder; the 12-epoch pair ~1.5 hours, the
 # 20-epoch default MHA-JAM ~1 hour, MHA-JAM (off-road) ~1.3 hours, MTP ~25 min: it stops early; the two scaled 20-epoch
-# runs ~1 hour each, their classifier refits a few minutes each, the classifier-norm runs ~1, ~1.3, ~1.1 and ~0.6-1.1 hours);
+# runs ~1 hour each, their classifier refits a few minutes each, the classifier-norm runs ~1, ~1.3, ~1.1, ~0.6-1.1 and ~1 hours);
 # pass a device to use a GPU: bash scripts/baselines.sh cuda
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -83,6 +83,8 @@ refit_ade or05-s1
 train_and_refit or05-s2 mha-jam-offroad "${SCALED[@]}" --set model.classifier_norm=batch --set model.offroad_weight=0.5 \
   --set seed=2
 refit_ade or05-s2
+# seed 0's classifier refit that way too (classifier-norm/offroad-lambda05/seed0-rerun: the or05 command trained again)
+refit_ade or05
 MODELS=cv,oracle,mha-jam,mha-jam-offroad,mha-jam-mlp,mha-jam-offroad-mlp,mtp,multipath,covernet
 .venv/bin/jam evaluate --data "$DATA" --split test --models "$MODELS" \
   --runs "$RUNS" --device "$DEVICE" --out "$OUT"
@@ -106,6 +108,7 @@ eval_both "$OUT/classifier-norm/offroad-lambda05" "cv,$RUNS/or05,$RUNS/or05-refi
 eval_both "$OUT/classifier-norm/offroad-lambda05/seed1" "cv,$RUNS/or05-s1,$RUNS/or05-s1-refit"
 eval_both "$OUT/classifier-norm/offroad-lambda05/seed1-rerun" "cv,$RUNS/or05-s1,$RUNS/or05-s1-refit,$RUNS/or05-s1-refit-ade"
 eval_both "$OUT/classifier-norm/offroad-lambda05/seed2" "cv,$RUNS/or05-s2,$RUNS/or05-s2-refit,$RUNS/or05-s2-refit-ade"
+eval_both "$OUT/classifier-norm/offroad-lambda05/seed0-rerun" "cv,$RUNS/or05,$RUNS/or05-refit,$RUNS/or05-refit-ade"
 cp "$RUNS/mha-jam-default/metrics.jsonl" "$OUT/default20/train_mha-jam.jsonl"
 cp "$RUNS/mha-jam-offroad-default/metrics.jsonl" "$OUT/default20/train_mha-jam-offroad.jsonl"
 cp "$RUNS/mtp-default/metrics.jsonl" "$OUT/default20/train_mtp.jsonl"
@@ -120,7 +123,7 @@ for pair in "mha-jam-scaled-bn:classifier-norm:mha-jam" "mha-jam-offroad-scaled-
   cp "$RUNS/$run-refit/refit.json" "$RUNS/$run-refit/metrics.jsonl" "$OUT/$page/refit/"
 done
 # the pages with both refits (refit-run/: the run's own target, refit-ade/: --target ade)
-for pair in "or05-s1:seed1-rerun" "or05-s2:seed2"; do
+for pair in "or05-s1:seed1-rerun" "or05-s2:seed2" "or05:seed0-rerun"; do
   IFS=: read -r run page <<< "$pair"
   page="$OUT/classifier-norm/offroad-lambda05/$page"
   mkdir -p "$page/refit-run" "$page/refit-ade"

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Quick start, command 1: set up, then run the main job on built-in defaults, 6-11 minutes on
+# Quick start, command 1: set up, then run the main job on built-in defaults, 5-11 minutes on
 # 2 CPU cores: simulate an episode (and report its traffic), generate the `default` prediction
 # dataset from rollouts, train MHA-JAM and the paper's learned baselines briefly (`quick` config),
 # evaluate them with the physics baselines, and draw MHA-JAM's attention: Table I, the metrics-vs-k

@@ -45,7 +45,7 @@ def _step(model, opt, batch, cfg) -> None:
     opt.step()
 
 
-def rate(name: str, ds: PredictionDataset, steps: int, loader: bool) -> float:
+def rate(name: str, ds: PredictionDataset, steps: int, loader: bool, workers: int) -> float:
     cfg = train_config("default")
     torch.manual_seed(0)
     model = build_model(name, {**cfg.model, "future_steps": int(ds.inst["future"].shape[1])})
@@ -54,7 +54,6 @@ def rate(name: str, ds: PredictionDataset, steps: int, loader: bool) -> float:
     model.to(memory_format=torch.channels_last).train()
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     dev = torch.device("cpu")
-    workers = loader_workers(cfg.num_workers, dev)[0]  # as jam train chooses them
     dl = torch.utils.data.DataLoader(ds, batch_size=cfg.batch_size, shuffle=True, num_workers=workers,
                                      collate_fn=collate, generator=torch.Generator().manual_seed(0),
                                      persistent_workers=workers > 0)
@@ -88,11 +87,11 @@ def main() -> None:
         if not args.data:
             generate(preset_config("default"), root, workers=2, progress=True)
         ds = PredictionDataset(root, "train")
-        workers = loader_workers(train_config("default").num_workers, torch.device("cpu"))[0]
+        workers = loader_workers(train_config("default").num_workers, torch.device("cpu"))[0]  # as jam train's
         res = {"threads": torch.get_num_threads(), "batch_size": 32, "loader_workers": workers}
         for name in args.models.split(","):
-            r_loader = rate(name, ds, args.steps, loader=True)
-            r_fixed = rate(name, ds, args.steps, loader=False)
+            r_loader = rate(name, ds, args.steps, loader=True, workers=workers)
+            r_fixed = rate(name, ds, args.steps, loader=False, workers=workers)
             print(f"{name}: {r_loader:.0f} samples/s through the loader ({workers} workers), "
                   f"{r_fixed:.0f} samples/s on a fixed in-memory batch")
             res[f"{name}_train_samples_per_second"] = r_loader

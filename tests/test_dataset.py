@@ -385,3 +385,24 @@ def test_cli_generate_and_stats(tiny, tmp_path, capsys):
     assert main(["generate", "--preset", "nuscenes", "--out", str(root), "--quiet"]) == 2
     assert "holds another dataset" in capsys.readouterr().err
     assert main(["generate", "--preset", "galaxy", "--out", str(tmp_path / "x"), "--quiet"]) == 2
+
+
+def test_generate_defaults_to_one_worker_per_usable_core_and_does_not_load_torch(tmp_path, monkeypatch):
+    import multiprocessing as mp
+    import os
+    import subprocess
+    import sys
+
+    from training.cores import usable_cores
+
+    if hasattr(os, "sched_getaffinity"):
+        assert usable_cores() == len(os.sched_getaffinity(0))  # the affinity mask, not cpu_count
+    started = []
+    monkeypatch.setattr(mp, "get_context", lambda *a: started.append(a) or pytest.fail("started a pool"))
+    monkeypatch.setattr(datagen, "usable_cores", lambda: 1)  # e.g. `taskset -c 0 jam generate`
+    cfg = preset_config("small", **{**TINY, "split_sizes": (8, 4, 4, 4)})
+    generate(cfg, tmp_path / "one", progress=False)
+    assert not started
+    code = "import sys, training.datagen; print('torch' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "False"  # generation stays free of torch's import time in every worker

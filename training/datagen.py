@@ -36,6 +36,7 @@ from envs.geometry import world_to_target
 from envs.instances import target_inputs
 from envs.layout import sample_layout
 from envs.world import World
+from training.cores import usable_cores
 
 __all__ = ["DatasetConfig", "PRESETS", "SPLITS", "SCHEMA_VERSION", "TARGET_SELECTIONS", "generate", "load_manifest",
            "ManifestError", "rollout_episode", "extract_instances", "maneuver_label"]
@@ -456,7 +457,7 @@ def generate(cfg: DatasetConfig, root: str | os.PathLike, workers: int | None = 
         bar.refresh()
 
     show()
-    workers = max(1, workers if workers is not None else (os.cpu_count() or 1))
+    workers = max(1, workers if workers is not None else usable_cores())
     pool = None
     try:
         while True:

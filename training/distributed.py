@@ -10,6 +10,8 @@ from dataclasses import dataclass
 
 import torch
 
+from training.cores import usable_cores
+
 __all__ = ["Dist", "finish_distributed", "init_distributed", "loader_workers", "resolve_device"]
 
 #: whether this process's group was created by :func:`init_distributed` (then it is ours to end)
@@ -118,14 +120,6 @@ def bf16_choice(setting: bool | str, dev: torch.device) -> tuple[bool, str]:
     p = probe_bf16()
     return bool(p["use_bf16"]), (f"bf16=auto: measured bf16 matmul {p['bf16_gflops']:.0f} against fp32 "
                                  f"{p['fp32_gflops']:.0f} GFLOP/s; --set bf16=false or true overrides")
-
-
-def usable_cores() -> int:
-    """The CPU cores this process may run on (its affinity mask where the OS has one)."""
-    try:
-        return len(os.sched_getaffinity(0))
-    except (AttributeError, OSError):
-        return os.cpu_count() or 1
 
 
 def loader_workers(setting: int | str, dev: torch.device, local_world: int | None = None) -> tuple[int, str]:

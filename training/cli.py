@@ -311,7 +311,7 @@ def build_parser() -> argparse.ArgumentParser:
     g = sub.add_parser("generate", help="generate a prediction dataset from rollouts (resumable)")
     g.add_argument("--preset", default="default", help="small, default or nuscenes")
     g.add_argument("--out", required=True, help="dataset folder")
-    g.add_argument("--workers", type=int, default=None, help="worker processes (default: one per core this process may use)")
+    g.add_argument("--workers", type=int, default=None, help="worker processes (default: one per usable core)")
     g.add_argument("--seed", type=int, default=None)
     g.add_argument("--config", help="JSON object of DatasetConfig fields overriding the preset")
     g.add_argument("--quiet", action="store_true")

@@ -85,6 +85,20 @@ train_and_refit or05-s2 mha-jam-offroad "${SCALED[@]}" --set model.classifier_no
 refit_ade or05-s2
 # seed 0's classifier refit that way too (classifier-norm/offroad-lambda05/seed0-rerun: the or05 command trained again)
 refit_ade or05
+# the paper's map (model.map_layers=scene) at the default config's full 20 epochs, patience off, each run's best epoch
+# on the first 1,280 val instances (results/nuscenes/ablation-20epochs-scene-scaled-bn: the four variants, and
+# MHA-JAM (off-road) with lambda_or = 0.5 in offroad/)
+SCENE=("${SCALED[@]}" --set model.classifier_norm=batch --set model.map_layers=scene --set max_val_batches=40 \
+  --set patience=0)
+for m in mha-jam mha-m mha-sam mha-jah; do
+  if [ ! -f "$RUNS/scene-$m/best.pt" ]; then
+    .venv/bin/jam train --data "$DATA" --set bf16="$BF16" --model "$m" "${SCENE[@]}" --out "$RUNS/scene-$m" --device "$DEVICE"
+  fi
+done
+if [ ! -f "$RUNS/scene-or05/best.pt" ]; then
+  .venv/bin/jam train --data "$DATA" --set bf16="$BF16" --model mha-jam-offroad "${SCENE[@]}" --set model.offroad_weight=0.5 \
+    --out "$RUNS/scene-or05" --device "$DEVICE"
+fi
 MODELS=cv,oracle,mha-jam,mha-jam-offroad,mha-jam-mlp,mha-jam-offroad-mlp,mtp,multipath,covernet
 .venv/bin/jam evaluate --data "$DATA" --split test --models "$MODELS" \
   --runs "$RUNS" --device "$DEVICE" --out "$OUT"
@@ -131,6 +145,13 @@ for pair in "or05-s1:seed1-rerun" "or05-s2:seed2" "or05:seed0-rerun"; do
   cp "$RUNS/$run-refit/refit.json" "$RUNS/$run-refit/metrics.jsonl" "$page/refit-run/"
   cp "$RUNS/$run-refit-ade/refit.json" "$RUNS/$run-refit-ade/metrics.jsonl" "$page/refit-ade/"
 done
+P20="$OUT/ablation-20epochs-scene-scaled-bn"
+eval_both "$P20/seed0" "cv,$RUNS/scene-mha-jam,$RUNS/scene-mha-m,$RUNS/scene-mha-sam,$RUNS/scene-mha-jah"
+.venv/bin/jam evaluate --data "$DATA" --split val --device "$DEVICE" --out "$P20/seed0/val" \
+  --models "cv,$RUNS/scene-mha-jam,$RUNS/scene-mha-m,$RUNS/scene-mha-sam,$RUNS/scene-mha-jah"
+eval_both "$P20/offroad" "cv,$RUNS/scene-or05"
+for m in mha-jam mha-m mha-sam mha-jah; do cp "$RUNS/scene-$m/metrics.jsonl" "$P20/seed0/train_$m.jsonl"; done
+cp "$RUNS/scene-or05/metrics.jsonl" "$P20/offroad/train_mha-jam-offroad.jsonl"
 for m in mha-jam mha-jam-offroad mha-jam-mlp mha-jam-offroad-mlp mtp multipath covernet; do cp "$RUNS/$m/metrics.jsonl" "$OUT/train_$m.jsonl"; done
 .venv/bin/jam visualize --run "$RUNS/mha-jam" --data "$DATA" --out "$OUT/attention" --max-instances 2000
 .venv/bin/jam visualize --run "$RUNS/mha-jam-default" --data "$DATA" --out "$OUT/default20/attention" --max-instances 2000

@@ -99,6 +99,7 @@ if [ ! -f "$RUNS/scene-or05/best.pt" ]; then
   .venv/bin/jam train --data "$DATA" --set bf16="$BF16" --model mha-jam-offroad "${SCENE[@]}" --set model.offroad_weight=0.5 \
     --out "$RUNS/scene-or05" --device "$DEVICE"
 fi
+refit_ade scene-or05
 MODELS=cv,oracle,mha-jam,mha-jam-offroad,mha-jam-mlp,mha-jam-offroad-mlp,mtp,multipath,covernet
 .venv/bin/jam evaluate --data "$DATA" --split test --models "$MODELS" \
   --runs "$RUNS" --device "$DEVICE" --out "$OUT"
@@ -149,9 +150,11 @@ P20="$OUT/ablation-20epochs-scene-scaled-bn"
 eval_both "$P20/seed0" "cv,$RUNS/scene-mha-jam,$RUNS/scene-mha-m,$RUNS/scene-mha-sam,$RUNS/scene-mha-jah"
 .venv/bin/jam evaluate --data "$DATA" --split val --device "$DEVICE" --out "$P20/seed0/val" \
   --models "cv,$RUNS/scene-mha-jam,$RUNS/scene-mha-m,$RUNS/scene-mha-sam,$RUNS/scene-mha-jah"
-eval_both "$P20/offroad" "cv,$RUNS/scene-or05"
+eval_both "$P20/offroad" "cv,$RUNS/scene-or05,$RUNS/scene-or05-refit-ade"
 for m in mha-jam mha-m mha-sam mha-jah; do cp "$RUNS/scene-$m/metrics.jsonl" "$P20/seed0/train_$m.jsonl"; done
 cp "$RUNS/scene-or05/metrics.jsonl" "$P20/offroad/train_mha-jam-offroad.jsonl"
+mkdir -p "$P20/offroad/refit-ade"
+cp "$RUNS/scene-or05-refit-ade/refit.json" "$RUNS/scene-or05-refit-ade/metrics.jsonl" "$P20/offroad/refit-ade/"
 for m in mha-jam mha-jam-offroad mha-jam-mlp mha-jam-offroad-mlp mtp multipath covernet; do cp "$RUNS/$m/metrics.jsonl" "$OUT/train_$m.jsonl"; done
 .venv/bin/jam visualize --run "$RUNS/mha-jam" --data "$DATA" --out "$OUT/attention" --max-instances 2000
 .venv/bin/jam visualize --run "$RUNS/mha-jam-default" --data "$DATA" --out "$OUT/default20/attention" --max-instances 2000

@@ -18,43 +18,31 @@ OUT=${OUT:-results/nuscenes}
 BF16=${BF16:-false}
 bash scripts/setup.sh
 .venv/bin/jam generate --preset nuscenes --out "$DATA"          # resumes; a finished dataset is kept
-for m in mha-jam mha-jam-offroad mtp multipath covernet; do
-  if [ ! -f "$RUNS/$m/best.pt" ]; then
-    .venv/bin/jam train --data "$DATA" --set bf16="$BF16" --model "$m" --set epochs="$EPOCHS" --out "$RUNS/$m" --device "$DEVICE"
-  fi
-done
-# MHA-JAM and MHA-JAM (off-road) with the mlp decoder instead of the paper's LSTM (model.decoder)
-for m in mha-jam mha-jam-offroad; do
-  if [ ! -f "$RUNS/$m-mlp/best.pt" ]; then
-    .venv/bin/jam train --data "$DATA" --set bf16="$BF16" --model "$m" --set epochs="$EPOCHS" --set model.decoder=mlp \
-      --set model.decoder_hidden=256 --out "$RUNS/$m-mlp" --device "$DEVICE"
-  fi
-done
-# 12 epochs: MHA-JAM (off-road, mlp decoder) and MTP at equal budget (results/nuscenes/epochs12)
-if [ ! -f "$RUNS/mha-jam-offroad-mlp-12/best.pt" ]; then
-  .venv/bin/jam train --data "$DATA" --set bf16="$BF16" --model mha-jam-offroad --set epochs=12 --set model.decoder=mlp \
-    --set model.decoder_hidden=256 --out "$RUNS/mha-jam-offroad-mlp-12" --device "$DEVICE"
-fi
-if [ ! -f "$RUNS/mtp-12/best.pt" ]; then
-  .venv/bin/jam train --data "$DATA" --set bf16="$BF16" --model mtp --set epochs=12 --out "$RUNS/mtp-12" --device "$DEVICE"
-fi
-# the default training config as it stands (20 epochs, cosine, patience 5): the paper's MHA-JAM (results/nuscenes/default20)
-# MHA-JAM (off-road) (results/nuscenes/default20/offroad) and MTP at that equal budget (results/nuscenes/default20/mtp)
-for m in mha-jam mha-jam-offroad mtp; do
-  if [ ! -f "$RUNS/$m-default/best.pt" ]; then
-    .venv/bin/jam train --data "$DATA" --set bf16="$BF16" --model "$m" --out "$RUNS/$m-default" --device "$DEVICE"
-  fi
-done
-# train RUN (a folder under $RUNS) as MODEL with the given --set options unless it has finished, then refit its mode
-# classifier on the frozen model into RUN-refit unless that has finished
-train_and_refit() {
+# train RUN (a folder under $RUNS) as MODEL with the given options unless it has finished
+train_once() {
   local run=$1 model=$2
   shift 2
   if [ ! -f "$RUNS/$run/best.pt" ]; then
     .venv/bin/jam train --data "$DATA" --set bf16="$BF16" --model "$model" "$@" --out "$RUNS/$run" --device "$DEVICE"
   fi
-  if [ ! -f "$RUNS/$run-refit/best.pt" ]; then
-    .venv/bin/jam refit-classifier --run "$RUNS/$run" --data "$DATA" --out "$RUNS/$run-refit" --device "$DEVICE"
+}
+for m in mha-jam mha-jam-offroad mtp multipath covernet; do train_once "$m" "$m" --set epochs="$EPOCHS"; done
+# MHA-JAM and MHA-JAM (off-road) with the mlp decoder instead of the paper's LSTM (model.decoder)
+for m in mha-jam mha-jam-offroad; do
+  train_once "$m-mlp" "$m" --set epochs="$EPOCHS" --set model.decoder=mlp --set model.decoder_hidden=256
+done
+# 12 epochs: MHA-JAM (off-road, mlp decoder) and MTP at equal budget (results/nuscenes/epochs12)
+train_once mha-jam-offroad-mlp-12 mha-jam-offroad --set epochs=12 --set model.decoder=mlp --set model.decoder_hidden=256
+train_once mtp-12 mtp --set epochs=12
+# the default training config as it stands (20 epochs, cosine, patience 5): the paper's MHA-JAM (results/nuscenes/default20)
+# MHA-JAM (off-road) (results/nuscenes/default20/offroad) and MTP at that equal budget (results/nuscenes/default20/mtp)
+for m in mha-jam mha-jam-offroad mtp; do train_once "$m-default" "$m"; done
+# train RUN as MODEL with the given --set options unless it has finished (train_once), then refit its mode
+# classifier on the frozen model into RUN-refit unless that has finished
+train_and_refit() {
+  train_once "$@"
+  if [ ! -f "$RUNS/$1-refit/best.pt" ]; then
+    .venv/bin/jam refit-classifier --run "$RUNS/$1" --data "$DATA" --out "$RUNS/$1-refit" --device "$DEVICE"
   fi
 }
 SCALED=(--set 'model.state_scale=[10,10,5,1,0.2]')
@@ -90,15 +78,8 @@ refit_ade or05
 # MHA-JAM (off-road) with lambda_or = 0.5 in offroad/)
 SCENE=("${SCALED[@]}" --set model.classifier_norm=batch --set model.map_layers=scene --set max_val_batches=40 \
   --set patience=0)
-for m in mha-jam mha-m mha-sam mha-jah; do
-  if [ ! -f "$RUNS/scene-$m/best.pt" ]; then
-    .venv/bin/jam train --data "$DATA" --set bf16="$BF16" --model "$m" "${SCENE[@]}" --out "$RUNS/scene-$m" --device "$DEVICE"
-  fi
-done
-if [ ! -f "$RUNS/scene-or05/best.pt" ]; then
-  .venv/bin/jam train --data "$DATA" --set bf16="$BF16" --model mha-jam-offroad "${SCENE[@]}" --set model.offroad_weight=0.5 \
-    --out "$RUNS/scene-or05" --device "$DEVICE"
-fi
+for m in mha-jam mha-m mha-sam mha-jah; do train_once "scene-$m" "$m" "${SCENE[@]}"; done
+train_once scene-or05 mha-jam-offroad "${SCENE[@]}" --set model.offroad_weight=0.5
 refit_ade scene-or05
 MODELS=cv,oracle,mha-jam,mha-jam-offroad,mha-jam-mlp,mha-jam-offroad-mlp,mtp,multipath,covernet
 .venv/bin/jam evaluate --data "$DATA" --split test --models "$MODELS" \

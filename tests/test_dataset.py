@@ -397,12 +397,15 @@ def test_generate_defaults_to_one_worker_per_usable_core_and_does_not_load_torch
 
     if hasattr(os, "sched_getaffinity"):
         assert usable_cores() == len(os.sched_getaffinity(0))  # the affinity mask, not cpu_count
-    started = []
-    monkeypatch.setattr(mp, "get_context", lambda *a: started.append(a) or pytest.fail("started a pool"))
+    def no_pool(*a):
+        pytest.fail("generate started a worker pool with one usable core")
+
+    monkeypatch.setattr(mp, "get_context", no_pool)
     monkeypatch.setattr(datagen, "usable_cores", lambda: 1)  # e.g. `taskset -c 0 jam generate`
     cfg = preset_config("small", **{**TINY, "split_sizes": (8, 4, 4, 4)})
-    generate(cfg, tmp_path / "one", progress=False)
-    assert not started
+    man = generate(cfg, tmp_path / "one", progress=False)
+    for split, want in zip(datagen.SPLITS, cfg.split_sizes, strict=True):  # generated in-process, every split
+        assert sum(sh["instances"] for sh in man["splits"][split]["shards"].values()) >= want, split
     code = "import sys, training.datagen; print('torch' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip() == "False"  # generation stays free of torch's import time in every worker

@@ -54,6 +54,7 @@ def rate(name: str, ds: PredictionDataset, steps: int, loader: bool, workers: in
     model.to(memory_format=torch.channels_last).train()
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     dev = torch.device("cpu")
+    workers = workers if loader else 0  # the fixed-batch path takes one batch: no worker pool for it
     dl = torch.utils.data.DataLoader(ds, batch_size=cfg.batch_size, shuffle=True, num_workers=workers,
                                      collate_fn=collate, generator=torch.Generator().manual_seed(0),
                                      persistent_workers=workers > 0)

@@ -152,6 +152,70 @@ def test_line_panels_fits_the_y_axis_when_asked(from_zero):
     assert (spread < 30) if from_zero else (spread > 100)
 
 
+@pytest.mark.parametrize("from_zero", [True, False])
+def test_curve_panels_fits_the_y_axis_when_asked(from_zero):
+    """As line_panels: a curve from 10 to 10.5 spans a few pixels from 0, most of the panel fitted."""
+    from training.plots import PALETTE, curve_panels
+
+    img = curve_panels(["m"], {"a": [([1.0, 2.0], [[10.0, 10.5]])]}, panel_size=(300, 300), from_zero=from_zero)
+    rows = np.nonzero((img == PALETTE[0]).all(-1)[:300].any(1))[0]
+    spread = rows.max() - rows.min()
+    assert (spread < 30) if from_zero else (spread > 100)
+
+
+def _log(path: Path, values: list[float]) -> Path:
+    path.write_text("".join(json.dumps({"epoch": i + 1, "minADE_5": v, "minADE_1": 2 * v}) + "\n"
+                            for i, v in enumerate(values)))
+    return path
+
+
+def test_val_curves_draws_each_name_in_one_colour(tmp_path):
+    """Two seeds of one name share its colour, a second name gets the next; a run folder reads its
+    metrics.jsonl; one panel per metric; the PNG is written."""
+    from training.plots import PALETTE
+
+    v = _script("val_curves")
+    run = tmp_path / "run"
+    run.mkdir()
+    _log(run / "metrics.jsonl", [3.0, 2.0, 1.0])
+    a1, b = _log(tmp_path / "a1.jsonl", [2.5, 1.5, 1.2]), _log(tmp_path / "b.jsonl", [1, 1, 1])
+    runs = v.parse([f"a={run},{a1}", f"b={b}"])
+    assert [len(p) for p in runs.values()] == [2, 1]
+    img = v.figure(runs, ["minADE_5", "minADE_1"])
+    assert img.shape[1] == 2 * 460
+    a_px = (img[:320] == PALETTE[0]).all(-1).sum()
+    b_px = (img[:320] == PALETTE[1]).all(-1).sum()
+    assert a_px > b_px > 0  # two curves of a per panel, one of b
+    out = tmp_path / "curves.png"
+    v.main([str(out), f"a={run}", "--metrics", "minADE_5"])
+    assert out.stat().st_size > 0 and not list(tmp_path.glob(".curves.*"))  # no temporary left
+
+
+def test_val_curves_errors_name_the_input(tmp_path):
+    v = _script("val_curves")
+    log = _log(tmp_path / "a.jsonl", [1.0, 2.0])
+    for spec, msg in (("a", "is not NAME=RUN"), ("=x", "is not NAME=RUN"), ("a=", "is not NAME=RUN")):
+        with pytest.raises(SystemExit, match=msg):
+            v.parse([spec])
+    with pytest.raises(SystemExit, match="'a' is given twice"):
+        v.parse([f"a={log}", f"a={log}"])
+    with pytest.raises(SystemExit, match="cannot read .*missing"):
+        v.read_log(tmp_path / "missing.jsonl", ["minADE_5"])
+    with pytest.raises(SystemExit, match=r"a.jsonl line 1 has no number for minFDE_5"):
+        v.read_log(log, ["minADE_5", "minFDE_5"])
+    bad = tmp_path / "bad.jsonl"
+    bad.write_text('{"epoch": 1, "minADE_5": 1.0}\n{"epoch": 2, \n')
+    with pytest.raises(SystemExit, match="bad.jsonl line 2 is not JSON"):
+        v.read_log(bad, ["minADE_5"])
+    empty = tmp_path / "empty.jsonl"
+    empty.write_text("\n")
+    with pytest.raises(SystemExit, match="holds no epoch"):
+        v.read_log(empty, ["minADE_5"])
+    with pytest.raises(SystemExit, match="names no metric"):
+        v.main([str(tmp_path / "x.png"), f"a={log}", "--metrics", ","])
+    assert not (tmp_path / "x.png").exists()
+
+
 def test_interaction_probe_sets_each_future_against_the_target_alone():
     """The untouched copy of the world replays the ground truth (probe() raises otherwise); alone, the
     target keeps the world to itself: nobody else is active and nobody arrives."""

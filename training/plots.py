@@ -24,6 +24,17 @@ def _nice_ticks(lo: float, hi: float, n: int = 5) -> list[float]:
     return [start + i * step for i in range(int(math.ceil((hi - start) / step)) + 1)]
 
 
+def _y_ticks(vals: Sequence[float], from_zero: bool) -> list[float]:
+    """A panel's y ticks: from 0 (or the lowest value, if below) to 5% above the highest, or with
+    ``from_zero=False`` fitted to the values with 5% of their range either side."""
+    if not vals:
+        return _nice_ticks(0.0, 1.0)
+    if from_zero:
+        return _nice_ticks(min(0.0, min(vals)), max(vals) * 1.05 if max(vals) > 0 else 1.0)
+    pad = 0.05 * (max(vals) - min(vals)) or 0.05 * abs(max(vals)) or 1.0
+    return _nice_ticks(min(vals) - pad, max(vals) + pad)
+
+
 def line_panels(panels: Sequence[tuple[str, str]], series: dict[str, dict[str, float]], xs: Sequence[int],
                 panel_size: tuple[int, int] = (420, 320), xlabel: str = "k", from_zero: bool = True) -> np.ndarray:
     """RGB uint8 image of side-by-side panels. ``panels``: (title, key pattern with ``{}`` for x);
@@ -41,11 +52,7 @@ def line_panels(panels: Sequence[tuple[str, str]], series: dict[str, dict[str, f
     for p, (title, pattern) in enumerate(panels):
         x0 = p * W
         vals = [series[s][pattern.format(x)] for s in series for x in xs]
-        if from_zero:
-            ticks = _nice_ticks(min(0.0, min(vals)), max(vals) * 1.05 if max(vals) > 0 else 1.0)
-        else:
-            pad = 0.05 * (max(vals) - min(vals)) or 0.05 * abs(max(vals)) or 1.0
-            ticks = _nice_ticks(min(vals) - pad, max(vals) + pad)
+        ticks = _y_ticks(vals, from_zero)
         ylo, yhi = ticks[0], ticks[-1]
 
         def px(x, y, x0=x0, ylo=ylo, yhi=yhi):
@@ -82,10 +89,11 @@ def line_panels(panels: Sequence[tuple[str, str]], series: dict[str, dict[str, f
 
 def curve_panels(panels: Sequence[str], curves: dict[str, list[tuple[Sequence[float], Sequence[Sequence[float]]]]],
                  hlines: dict[str, Sequence[float]] | None = None, xlabel: str = "x",
-                 panel_size: tuple[int, int] = (460, 320)) -> np.ndarray:
+                 panel_size: tuple[int, int] = (460, 320), from_zero: bool = True) -> np.ndarray:
     """RGB uint8 image of side-by-side panels of curves over a float x axis. ``curves``: name ->
     list of (xs, [ys per panel]) (several curves per name share its colour, e.g. training seeds);
-    ``hlines``: name -> one level per panel (dashed reference lines)."""
+    ``hlines``: name -> one level per panel (dashed reference lines). Each y axis starts at 0 unless
+    ``from_zero=False``, which fits it to the panel's values."""
     import cv2
 
     hlines = hlines or {}
@@ -102,7 +110,7 @@ def curve_panels(panels: Sequence[str], curves: dict[str, list[tuple[Sequence[fl
         x0 = p * W
         vals = [y for c in curves.values() for _, ys in c for y in ys[p] if math.isfinite(y)]
         vals += [h[p] for h in hlines.values()]
-        ticks = _nice_ticks(min([0.0, *vals]), max(vals) * 1.05 if vals and max(vals) > 0 else 1.0)
+        ticks = _y_ticks(vals, from_zero)
         ylo, yhi = ticks[0], ticks[-1]
 
         def px(x, y, x0=x0, ylo=ylo, yhi=yhi):

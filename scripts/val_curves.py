@@ -1,0 +1,86 @@
+"""Draw the validation curves of several training runs: each run's ``metrics.jsonl`` (one line per
+epoch, as ``jam train`` writes it), a metric per panel against the epoch, the runs of one name (its
+seeds) in one colour. Writes a PNG.
+
+    python scripts/val_curves.py OUT.png NAME=RUN[,RUN...] [NAME=RUN[,RUN...] ...] \
+        [--metrics minADE_5,minADE_1]
+
+Each RUN is a run folder (its ``metrics.jsonl``) or a ``metrics.jsonl``-style file itself (the
+``train_*.jsonl`` copies under ``results/``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from training.media import write_png  # noqa: E402
+from training.plots import curve_panels  # noqa: E402
+
+
+def read_log(path: Path, metrics: list[str]) -> tuple[list[float], list[list[float]]]:
+    """(epochs, [values per metric]) of one run's log; every line must hold ``epoch`` and each metric."""
+    path = path / "metrics.jsonl" if path.is_dir() else path
+    try:
+        text = path.read_text()
+    except OSError as e:
+        raise SystemExit(f"val_curves: cannot read {path} ({e.strerror or e})") from e
+    epochs: list[float] = []
+    values: list[list[float]] = [[] for _ in metrics]
+    for n, line in enumerate(text.splitlines(), 1):
+        if not line.strip():
+            continue
+        try:
+            row = json.loads(line)
+        except json.JSONDecodeError as e:
+            raise SystemExit(f"val_curves: {path} line {n} is not JSON ({e.msg})") from e
+        missing = [k for k in ("epoch", *metrics) if not isinstance(row.get(k), (int, float))]
+        if missing:
+            raise SystemExit(f"val_curves: {path} line {n} has no number for {', '.join(missing)}")
+        epochs.append(float(row["epoch"]))
+        for v, k in zip(values, metrics, strict=True):
+            v.append(float(row[k]) if math.isfinite(row[k]) else math.nan)
+    if not epochs:
+        raise SystemExit(f"val_curves: {path} holds no epoch")
+    return epochs, values
+
+
+def parse(specs: list[str]) -> dict[str, list[Path]]:
+    """NAME -> run paths, from ``NAME=RUN[,RUN...]`` arguments (each name once)."""
+    runs: dict[str, list[Path]] = {}
+    for spec in specs:
+        name, sep, paths = spec.partition("=")
+        if not sep or not name.strip() or not paths.strip():
+            raise SystemExit(f"val_curves: {spec!r} is not NAME=RUN[,RUN...]")
+        if name in runs:
+            raise SystemExit(f"val_curves: {name!r} is given twice (list its runs in one NAME=RUN,RUN)")
+        runs[name] = [Path(p) for p in paths.split(",") if p]
+    return runs
+
+
+def figure(runs: dict[str, list[Path]], metrics: list[str]):
+    curves = {name: [read_log(p, metrics) for p in paths] for name, paths in runs.items()}
+    return curve_panels([f"validation {m}" for m in metrics], curves, xlabel="epoch", from_zero=False)
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("png", type=Path)
+    ap.add_argument("runs", nargs="+", help="NAME=RUN[,RUN...]")
+    ap.add_argument("--metrics", default="minADE_5,minADE_1", help="comma-separated keys of the logs")
+    args = ap.parse_args(argv)
+    metrics = [m for m in args.metrics.split(",") if m]
+    if not metrics:
+        raise SystemExit("val_curves: --metrics names no metric")
+    img = figure(parse(args.runs), metrics)
+    write_png(args.png, img)
+    print(f"wrote {args.png}")
+
+
+if __name__ == "__main__":
+    main()

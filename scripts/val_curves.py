@@ -23,6 +23,17 @@ from training.media import write_png  # noqa: E402
 from training.plots import curve_panels  # noqa: E402
 
 
+def _number(x) -> bool:
+    """A JSON number that fits a float (not a bool; NaN and infinities allowed: drawn as gaps)."""
+    if isinstance(x, bool) or not isinstance(x, (int, float)):
+        return False
+    try:
+        float(x)
+    except OverflowError:
+        return False
+    return True
+
+
 def read_log(path: Path, metrics: list[str]) -> tuple[list[float], list[list[float]]]:
     """(epochs, [values per metric]) of one run's log; every line must hold ``epoch`` and each metric."""
     path = path / "metrics.jsonl" if path.is_dir() else path
@@ -30,6 +41,8 @@ def read_log(path: Path, metrics: list[str]) -> tuple[list[float], list[list[flo
         text = path.read_text()
     except OSError as e:
         raise SystemExit(f"val_curves: cannot read {path} ({e.strerror or e})") from e
+    except UnicodeDecodeError as e:
+        raise SystemExit(f"val_curves: {path} is not text ({e.reason} at byte {e.start})") from e
     epochs: list[float] = []
     values: list[list[float]] = [[] for _ in metrics]
     for n, line in enumerate(text.splitlines(), 1):
@@ -39,12 +52,14 @@ def read_log(path: Path, metrics: list[str]) -> tuple[list[float], list[list[flo
             row = json.loads(line)
         except json.JSONDecodeError as e:
             raise SystemExit(f"val_curves: {path} line {n} is not JSON ({e.msg})") from e
-        missing = [k for k in ("epoch", *metrics) if not isinstance(row.get(k), (int, float))]
+        if not isinstance(row, dict):
+            raise SystemExit(f"val_curves: {path} line {n} is not a JSON object (one epoch's metrics)")
+        missing = [k for k in ("epoch", *metrics) if not _number(row.get(k))]
         if missing:
             raise SystemExit(f"val_curves: {path} line {n} has no number for {', '.join(missing)}")
         epochs.append(float(row["epoch"]))
         for v, k in zip(values, metrics, strict=True):
-            v.append(float(row[k]) if math.isfinite(row[k]) else math.nan)
+            v.append(float(row[k]) if math.isfinite(float(row[k])) else math.nan)
     if not epochs:
         raise SystemExit(f"val_curves: {path} holds no epoch")
     return epochs, values
@@ -60,6 +75,8 @@ def parse(specs: list[str]) -> dict[str, list[Path]]:
         if name in runs:
             raise SystemExit(f"val_curves: {name!r} is given twice (list its runs in one NAME=RUN,RUN)")
         runs[name] = [Path(p) for p in paths.split(",") if p]
+        if not runs[name]:
+            raise SystemExit(f"val_curves: {spec!r} is not NAME=RUN[,RUN...] (it names no run)")
     return runs
 
 
@@ -77,6 +94,8 @@ def main(argv: list[str] | None = None) -> None:
     metrics = [m for m in args.metrics.split(",") if m]
     if not metrics:
         raise SystemExit("val_curves: --metrics names no metric")
+    if args.png.suffix.lower() != ".png":
+        raise SystemExit(f"val_curves: the output {str(args.png)!r} must end in .png")
     img = figure(parse(args.runs), metrics)
     write_png(args.png, img)
     print(f"wrote {args.png}")

@@ -177,15 +177,21 @@ def test_val_curves_draws_each_name_in_one_colour(tmp_path):
     v = _script("val_curves")
     run = tmp_path / "run"
     run.mkdir()
-    _log(run / "metrics.jsonl", [3.0, 2.0, 1.0])
-    a1, b = _log(tmp_path / "a1.jsonl", [2.5, 1.5, 1.2]), _log(tmp_path / "b.jsonl", [1, 1, 1])
+    _log(run / "metrics.jsonl", [10.0, 9.5, 9.0])
+    a1, b = _log(tmp_path / "a1.jsonl", [9.8, 9.4, 9.2]), _log(tmp_path / "b.jsonl", [9.5, 9.5, 9.5])
     runs = v.parse([f"a={run},{a1}", f"b={b}"])
     assert [len(p) for p in runs.values()] == [2, 1]
     img = v.figure(runs, ["minADE_5", "minADE_1"])
     assert img.shape[1] == 2 * 460
-    a_px = (img[:320] == PALETTE[0]).all(-1).sum()
-    b_px = (img[:320] == PALETTE[1]).all(-1).sum()
-    assert a_px > b_px > 0  # two curves of a per panel, one of b
+    plot = img[:320]
+    a_px = (plot == PALETTE[0]).all(-1).sum()
+    b_px = (plot == PALETTE[1]).all(-1).sum()
+    assert a_px > 1.3 * b_px > 0  # two curves of a per panel, one of b
+    assert not (plot == PALETTE[2]).all(-1).any()  # a's second seed is not a colour of its own
+    # fitted y axes: a's minADE_5 curve (10 -> 9) spans most of the panel's 250-pixel plot height,
+    # not the tenth of it an axis from 0 would give
+    rows = np.nonzero((plot[:, :460] == PALETTE[0]).all(-1).any(1))[0]
+    assert rows.max() - rows.min() > 120
     out = tmp_path / "curves.png"
     v.main([str(out), f"a={run}", "--metrics", "minADE_5"])
     assert out.stat().st_size > 0 and not list(tmp_path.glob(".curves.*"))  # no temporary left
@@ -211,9 +217,25 @@ def test_val_curves_errors_name_the_input(tmp_path):
     empty.write_text("\n")
     with pytest.raises(SystemExit, match="holds no epoch"):
         v.read_log(empty, ["minADE_5"])
+    for text, msg in (("[1, 2]\n", "line 1 is not a JSON object"),
+                      ('{"epoch": true, "minADE_5": 1.0}\n', "line 1 has no number for epoch"),
+                      ('{"epoch": 1, "minADE_5": 1' + "0" * 400 + "}\n", "line 1 has no number for minADE_5")):
+        bad.write_text(text)
+        with pytest.raises(SystemExit, match=msg):
+            v.read_log(bad, ["minADE_5"])
+    bad.write_bytes(b"\xff\xfe{")
+    with pytest.raises(SystemExit, match="bad.jsonl is not text"):
+        v.read_log(bad, ["minADE_5"])
+    with pytest.raises(SystemExit, match="it names no run"):
+        v.parse(["a=,"])
+    out = tmp_path / "x.png"
     with pytest.raises(SystemExit, match="names no metric"):
-        v.main([str(tmp_path / "x.png"), f"a={log}", "--metrics", ","])
-    assert not (tmp_path / "x.png").exists()
+        v.main([str(out), f"a={log}", "--metrics", ","])
+    with pytest.raises(SystemExit, match="must end in .png"):
+        v.main([str(tmp_path / "x.jpg"), f"a={log}"])
+    with pytest.raises(SystemExit, match="bad.jsonl is not text"):  # a bad log: no picture, no temporary
+        v.main([str(out), f"a={log}", f"b={bad}"])
+    assert not list(tmp_path.glob("*x.*"))
 
 
 def test_interaction_probe_sets_each_future_against_the_target_alone():

@@ -1,10 +1,10 @@
 #!/usr/bin/env bash
 # Reproduce results/nuscenes: MHA-JAM and the paper's baselines on the nuscenes preset (32,186 / 8,560 / 9,041
 # instances), Table I on test and on test_unseen (layouts never seen in training).
-# About 20.5 hours on 2 idle CPU cores (each MHA-JAM ~1 hour, ~45 min with the mlp decoder; the 12-epoch pair ~1.5 hours,
-# the 20-epoch default MHA-JAM ~1 hour, MHA-JAM (off-road) ~1.3 hours, MTP ~25 min: it stops early; the two scaled
-# 20-epoch runs ~1 hour each, their classifier refits a few minutes each, the classifier-norm runs ~1, ~1.3, ~1.1,
-# ~0.6-1.1 and ~1 hours, the five paper's-map 20-epoch runs ~45 min each);
+# About 24 hours on 2 idle CPU cores (each MHA-JAM ~1 hour, ~45 min with the mlp decoder; the 12-epoch pair
+# ~1.5 hours, the 20-epoch default MHA-JAM ~1 hour, MHA-JAM (off-road) ~1.3 hours, MTP ~25 min: it stops early; the
+# two scaled 20-epoch runs ~1 hour each, their classifier refits a few minutes each, the classifier-norm runs ~1, ~1.3,
+# ~1.1, ~0.6-1.1 and ~1 hours, the ten paper's-map 20-epoch runs ~45 min each);
 # pass a device to use a GPU: bash scripts/baselines.sh cuda
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -82,6 +82,10 @@ SCENE=("${SCALED[@]}" --set model.classifier_norm=batch --set model.map_layers=s
 for m in mha-jam mha-m mha-sam mha-jah; do train_once "scene-$m" "$m" "${SCENE[@]}"; done
 train_once scene-or05 mha-jam-offroad "${SCENE[@]}" --set model.offroad_weight=0.5
 refit_ade scene-or05
+# their second seed (seed1/), and MHA-JAM (off-road) at the class's own lambda_or = 1, seed 0 (offroad/lambda1/; the two
+# weights compared on val in offroad/val/)
+for m in mha-jam mha-m mha-sam mha-jah; do train_once "scene-$m-s1" "$m" "${SCENE[@]}" --set seed=1; done
+train_once scene-or1 mha-jam-offroad "${SCENE[@]}"
 MODELS=cv,oracle,mha-jam,mha-jam-offroad,mha-jam-mlp,mha-jam-offroad-mlp,mtp,multipath,covernet
 .venv/bin/jam evaluate --data "$DATA" --split test --models "$MODELS" \
   --runs "$RUNS" --device "$DEVICE" --out "$OUT"
@@ -134,6 +138,24 @@ eval_both "$P20/seed0" "cv,$RUNS/scene-mha-jam,$RUNS/scene-mha-m,$RUNS/scene-mha
   --models "cv,$RUNS/scene-mha-jam,$RUNS/scene-mha-m,$RUNS/scene-mha-sam,$RUNS/scene-mha-jah"
 eval_both "$P20/offroad" "cv,$RUNS/scene-or05,$RUNS/scene-or05-refit-ade"
 for m in mha-jam mha-m mha-sam mha-jah; do cp "$RUNS/scene-$m/metrics.jsonl" "$P20/seed0/train_$m.jsonl"; done
+S1="cv,$RUNS/scene-mha-jam-s1,$RUNS/scene-mha-m-s1,$RUNS/scene-mha-sam-s1,$RUNS/scene-mha-jah-s1"
+eval_both "$P20/seed1" "$S1"
+.venv/bin/jam evaluate --data "$DATA" --split val --device "$DEVICE" --out "$P20/seed1/val" --models "$S1"
+for m in mha-jam mha-m mha-sam mha-jah; do cp "$RUNS/scene-$m-s1/metrics.jsonl" "$P20/seed1/train_$m.jsonl"; done
+for sub in "" /test_unseen /val; do
+  .venv/bin/python scripts/ablation_seeds.py "$P20/seeds${sub//\//-}.md" "$P20/seeds${sub//\//-}.json" \
+    "0=$P20/seed0$sub/table1.json" "1=$P20/seed1$sub/table1.json"
+done
+CURVES=()
+for m in mha-jam mha-m mha-sam mha-jah; do CURVES+=("$m=$P20/seed0/train_$m.jsonl,$P20/seed1/train_$m.jsonl"); done
+.venv/bin/python scripts/val_curves.py "$P20/val_curves.png" "${CURVES[@]}"
+# the 4-epoch page's pooled seeds (committed; trained as that page says) beside these
+.venv/bin/python scripts/ablation_budgets.py "$P20/budgets.png" "$P20/budgets.md" \
+  "4024=$OUT/ablation-4epochs-scene-scaled-bn/seeds.json" "20120=$P20/seeds.json" --models mha-jam,mha-m,mha-sam,mha-jah
+.venv/bin/jam evaluate --data "$DATA" --split val --device "$DEVICE" --out "$P20/offroad/val" \
+  --models "cv,$RUNS/scene-or05,$RUNS/scene-or1"
+eval_both "$P20/offroad/lambda1" "cv,$RUNS/scene-or1"
+cp "$RUNS/scene-or1/metrics.jsonl" "$P20/offroad/lambda1/train_mha-jam-offroad.jsonl"
 cp "$RUNS/scene-or05/metrics.jsonl" "$P20/offroad/train_mha-jam-offroad.jsonl"
 mkdir -p "$P20/offroad/refit-ade"
 cp "$RUNS/scene-or05-refit-ade/refit.json" "$RUNS/scene-or05-refit-ade/metrics.jsonl" "$P20/offroad/refit-ade/"

@@ -133,15 +133,16 @@ for pair in "or05-s1:seed1-rerun" "or05-s2:seed2" "or05:seed0-rerun"; do
   cp "$RUNS/$run-refit-ade/refit.json" "$RUNS/$run-refit-ade/metrics.jsonl" "$page/refit-ade/"
 done
 P20="$OUT/ablation-20epochs-scene-scaled-bn"
-eval_both "$P20/seed0" "cv,$RUNS/scene-mha-jam,$RUNS/scene-mha-m,$RUNS/scene-mha-sam,$RUNS/scene-mha-jah"
-.venv/bin/jam evaluate --data "$DATA" --split val --device "$DEVICE" --out "$P20/seed0/val" \
-  --models "cv,$RUNS/scene-mha-jam,$RUNS/scene-mha-m,$RUNS/scene-mha-sam,$RUNS/scene-mha-jah"
+# each seed's four runs (seed 0's named scene-VARIANT, seed 1's scene-VARIANT-s1) on test, test_unseen and val
+for pair in "0:" "1:-s1"; do
+  IFS=: read -r seed suffix <<< "$pair"
+  models=cv
+  for m in mha-jam mha-m mha-sam mha-jah; do models+=",$RUNS/scene-$m$suffix"; done
+  eval_both "$P20/seed$seed" "$models"
+  .venv/bin/jam evaluate --data "$DATA" --split val --device "$DEVICE" --out "$P20/seed$seed/val" --models "$models"
+  for m in mha-jam mha-m mha-sam mha-jah; do cp "$RUNS/scene-$m$suffix/metrics.jsonl" "$P20/seed$seed/train_$m.jsonl"; done
+done
 eval_both "$P20/offroad" "cv,$RUNS/scene-or05,$RUNS/scene-or05-refit-ade"
-for m in mha-jam mha-m mha-sam mha-jah; do cp "$RUNS/scene-$m/metrics.jsonl" "$P20/seed0/train_$m.jsonl"; done
-S1="cv,$RUNS/scene-mha-jam-s1,$RUNS/scene-mha-m-s1,$RUNS/scene-mha-sam-s1,$RUNS/scene-mha-jah-s1"
-eval_both "$P20/seed1" "$S1"
-.venv/bin/jam evaluate --data "$DATA" --split val --device "$DEVICE" --out "$P20/seed1/val" --models "$S1"
-for m in mha-jam mha-m mha-sam mha-jah; do cp "$RUNS/scene-$m-s1/metrics.jsonl" "$P20/seed1/train_$m.jsonl"; done
 for sub in "" /test_unseen /val; do
   .venv/bin/python scripts/ablation_seeds.py "$P20/seeds${sub//\//-}.md" "$P20/seeds${sub//\//-}.json" \
     "0=$P20/seed0$sub/table1.json" "1=$P20/seed1$sub/table1.json"

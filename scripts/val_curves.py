@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 from pathlib import Path
 
@@ -24,7 +23,7 @@ from training.plots import curve_panels  # noqa: E402
 
 
 def _number(x) -> bool:
-    """A JSON number that fits a float (not a bool; NaN and infinities allowed: drawn as gaps)."""
+    """A JSON number that fits a float (not a bool; NaN and infinities are allowed, and the plot skips them)."""
     if isinstance(x, bool) or not isinstance(x, (int, float)):
         return False
     try:
@@ -59,7 +58,7 @@ def read_log(path: Path, metrics: list[str]) -> tuple[list[float], list[list[flo
             raise SystemExit(f"val_curves: {path} line {n} has no number for {', '.join(missing)}")
         epochs.append(float(row["epoch"]))
         for v, k in zip(values, metrics, strict=True):
-            v.append(float(row[k]) if math.isfinite(float(row[k])) else math.nan)
+            v.append(float(row[k]))  # curve_panels skips non-finite values
     if not epochs:
         raise SystemExit(f"val_curves: {path} holds no epoch")
     return epochs, values

@@ -197,6 +197,18 @@ def test_val_curves_draws_each_name_in_one_colour(tmp_path):
     assert out.stat().st_size > 0 and not list(tmp_path.glob(".curves.*"))  # no temporary left
 
 
+def test_val_curves_draws_around_non_finite_values(tmp_path):
+    """A NaN or infinite epoch (a diverged validation) is kept as read and left out of the line."""
+    v = _script("val_curves")
+    log = tmp_path / "a.jsonl"
+    log.write_text("".join(json.dumps({"epoch": i + 1, "minADE_5": x}) + "\n"
+                           for i, x in enumerate([2.0, float("nan"), float("inf"), 1.0])))
+    epochs, (ys,) = v.read_log(log, ["minADE_5"])
+    assert epochs == [1.0, 2.0, 3.0, 4.0] and ys[0] == 2.0 and ys[1] != ys[1] and ys[2] == float("inf")
+    img = v.figure({"a": [log]}, ["minADE_5"])
+    assert img.shape[1] == 460
+
+
 def test_val_curves_errors_name_the_input(tmp_path):
     v = _script("val_curves")
     log = _log(tmp_path / "a.jsonl", [1.0, 2.0])

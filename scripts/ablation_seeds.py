@@ -2,7 +2,9 @@
 every seed's value, the mean and the sample standard deviation, and the variants ranked by mean;
 and the first of ``--models`` head to head against each other one, on every Table I metric the
 pooled rows all have (lower is better on each): on how many its mean over the seeds is lower
-(and which it is not), and on how many per seed. Writes a Markdown table and a JSON file.
+(and which it is not), on how many per seed, and per metric the paired difference (first minus
+other, seed by seed: its mean and sd over the seeds, and at how many seeds the first is lower).
+Writes a Markdown table and a JSON file.
 
     python scripts/ablation_seeds.py OUT.md OUT.json SEED=REPORT.json [SEED=REPORT.json ...] \
         [--models mha-jam,mha-m,mha-sam,mha-jah]
@@ -70,8 +72,11 @@ def pool(seeds: dict[int, dict[str, dict[str, float]]], models: list[str]) -> di
 
 def head_to_head(seeds: dict[int, dict[str, dict[str, float]]], models: list[str]) -> dict:
     """``models[0]`` against each other model: over the seeds both have, on every :data:`TABLE1`
-    metric all their rows have, the metrics where its mean is lower ("wins", and "not": the rest)
-    and, per seed, how many it wins there."""
+    metric all their rows have, the metrics where its mean is lower ("wins", and "not": the rest),
+    per seed how many it wins there, and per metric the paired difference ``models[0] - other``
+    ("paired": the mean and sd of the per-seed differences, and "lower_at", the seeds where
+    ``models[0]`` is lower): seed-to-seed noise common to both cancels there, so a difference
+    of one sign at every seed can stand out where the two means' sds overlap."""
     first, out = models[0], {"model": models[0], "against": {}}
     for other in models[1:]:
         have = [s for s in sorted(seeds) if first in seeds[s] and other in seeds[s]]
@@ -81,8 +86,15 @@ def head_to_head(seeds: dict[int, dict[str, dict[str, float]]], models: list[str
         out["against"][other] = {
             "seeds": have, "metrics": ks, "wins": sum(mean[first][k] < mean[other][k] for k in ks),
             "not": [k for k in ks if not mean[first][k] < mean[other][k]],
-            "wins_per_seed": {str(s): sum(seeds[s][first][k] < seeds[s][other][k] for k in ks) for s in have}}
+            "wins_per_seed": {str(s): sum(seeds[s][first][k] < seeds[s][other][k] for k in ks) for s in have},
+            "paired": {k: paired([seeds[s][first][k] - seeds[s][other][k] for s in have]) for k in ks}}
     return out
+
+
+def paired(diffs: list[float]) -> dict:
+    """The per-seed differences' mean, sample sd and how many are below zero."""
+    return {"mean": statistics.mean(diffs), "sd": statistics.stdev(diffs), "lower_at": sum(d < 0 for d in diffs),
+            "seeds": len(diffs)}
 
 
 def markdown(p: dict) -> str:
@@ -104,6 +116,14 @@ def markdown(p: dict) -> str:
             lost = f" (not {', '.join(d['not'])})" if d["not"] else ""
             per = ", ".join(f"{v}" for v in d["wins_per_seed"].values())
             lines.append(f"| {other} | {d['wins']} of {len(d['metrics'])}{lost} | {per} |")
+        ks = [k for k in p["metrics"] if all(k in d["paired"] for d in h["against"].values())]
+        lines += ["", f"{h['model']} minus each, seed by seed: mean (sd) of the differences; at how many seeds "
+                  f"{h['model']} is lower:", "", f"| {h['model']} minus | " + " | ".join(ks) + " |",
+                  "|---|" + "---|" * len(ks)]
+        for other, d in h["against"].items():
+            cells = [f"{d['paired'][k]['mean']:+.3f} ({d['paired'][k]['sd']:.3f}); "
+                     f"{d['paired'][k]['lower_at']} of {d['paired'][k]['seeds']}" for k in ks]
+            lines.append(f"| {other} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 

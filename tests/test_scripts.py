@@ -2,6 +2,7 @@
 
 import importlib.util
 import json
+import statistics
 from pathlib import Path
 
 import numpy as np
@@ -50,6 +51,23 @@ def test_ablation_seeds_head_to_head_counts_every_table1_metric():
     assert h["metrics"] == list(s.TABLE1) and h["seeds"] == [0, 1]
     assert h["wins"] == 1 and h["wins_per_seed"] == {"0": 0, "1": 1}  # ties are not wins
     assert "minFDE_5" in h["not"] and "offroad_rate" not in h["not"]
+
+
+def test_ablation_seeds_paired_differences_cancel_the_common_seed_noise():
+    s = _script("ablation_seeds")
+    # a is 0.1 below b at two seeds, 0.05 above at the third, while both move by up to 1.0 between
+    # seeds: the means' sds (0.5) overlap, the paired differences do not move with the seed
+    seeds = {k: {"a": _row(x), "b": _row(x + 0.1)} for k, x in enumerate((1.0, 2.0, 1.5))}
+    seeds[2]["b"] = _row(1.5 - 0.05)  # except at seed 2, where a is 0.05 above
+    p = s.pool(seeds, ["a", "b"])
+    d = p["head_to_head"]["against"]["b"]["paired"]["minADE_5"]
+    assert d["mean"] == pytest.approx((-0.1 - 0.1 + 0.05) / 3)
+    assert d["sd"] == pytest.approx(statistics.stdev([-0.1, -0.1, 0.05]))
+    assert (d["lower_at"], d["seeds"]) == (2, 3)
+    assert p["models"]["a"]["minADE_5"]["sd"] == pytest.approx(0.5)  # the means spread six times as much
+    md = s.markdown(p)
+    assert "| a minus | minADE_1 | minADE_5 |" in md
+    assert "| b | -0.050 (0.087); 2 of 3 | -0.050 (0.087); 2 of 3 |" in md
 
 
 def test_ablation_seeds_errors_name_the_input(tmp_path):

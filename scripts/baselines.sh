@@ -1,10 +1,10 @@
 #!/usr/bin/env bash
 # Reproduce results/nuscenes: MHA-JAM and the paper's baselines on the nuscenes preset (32,186 / 8,560 / 9,041
 # instances), Table I on test and on test_unseen (layouts never seen in training).
-# About 24 hours on 2 idle CPU cores (each MHA-JAM ~1 hour, ~45 min with the mlp decoder; the 12-epoch pair
+# About 27 hours on 2 idle CPU cores (each MHA-JAM ~1 hour, ~45 min with the mlp decoder; the 12-epoch pair
 # ~1.5 hours, the 20-epoch default MHA-JAM ~1 hour, MHA-JAM (off-road) ~1.3 hours, MTP ~25 min: it stops early; the
 # two scaled 20-epoch runs ~1 hour each, their classifier refits a few minutes each, the classifier-norm runs ~1, ~1.3,
-# ~1.1, ~0.6-1.1 and ~1 hours, the ten paper's-map 20-epoch runs ~45 min each);
+# ~1.1, ~0.6-1.1 and ~1 hours, the fourteen paper's-map 20-epoch runs ~45 min each);
 # pass a device to use a GPU: bash scripts/baselines.sh cuda
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -85,6 +85,8 @@ refit_ade scene-or05
 # their second seed (seed1/), and MHA-JAM (off-road) at the class's own lambda_or = 1, seed 0 (offroad/lambda1/; the two
 # weights compared on val in offroad/val/)
 for m in mha-jam mha-m mha-sam mha-jah; do train_once "scene-$m-s1" "$m" "${SCENE[@]}" --set seed=1; done
+# and their third seed (seed2/)
+for m in mha-jam mha-m mha-sam mha-jah; do train_once "scene-$m-s2" "$m" "${SCENE[@]}" --set seed=2; done
 train_once scene-or1 mha-jam-offroad "${SCENE[@]}"
 MODELS=cv,oracle,mha-jam,mha-jam-offroad,mha-jam-mlp,mha-jam-offroad-mlp,mtp,multipath,covernet
 .venv/bin/jam evaluate --data "$DATA" --split test --models "$MODELS" \
@@ -133,8 +135,8 @@ for pair in "or05-s1:seed1-rerun" "or05-s2:seed2" "or05:seed0-rerun"; do
   cp "$RUNS/$run-refit-ade/refit.json" "$RUNS/$run-refit-ade/metrics.jsonl" "$page/refit-ade/"
 done
 P20="$OUT/ablation-20epochs-scene-scaled-bn"
-# each seed's four runs (seed 0's named scene-VARIANT, seed 1's scene-VARIANT-s1) on test, test_unseen and val
-for pair in "0:" "1:-s1"; do
+# each seed's four runs (seed 0's named scene-VARIANT, seed N's scene-VARIANT-sN) on test, test_unseen and val
+for pair in "0:" "1:-s1" "2:-s2"; do
   IFS=: read -r seed suffix <<< "$pair"
   models=cv
   for m in mha-jam mha-m mha-sam mha-jah; do models+=",$RUNS/scene-$m$suffix"; done
@@ -145,10 +147,10 @@ done
 eval_both "$P20/offroad" "cv,$RUNS/scene-or05,$RUNS/scene-or05-refit-ade"
 for sub in "" /test_unseen /val; do
   .venv/bin/python scripts/ablation_seeds.py "$P20/seeds${sub//\//-}.md" "$P20/seeds${sub//\//-}.json" \
-    "0=$P20/seed0$sub/table1.json" "1=$P20/seed1$sub/table1.json"
+    "0=$P20/seed0$sub/table1.json" "1=$P20/seed1$sub/table1.json" "2=$P20/seed2$sub/table1.json"
 done
 CURVES=()
-for m in mha-jam mha-m mha-sam mha-jah; do CURVES+=("$m=$P20/seed0/train_$m.jsonl,$P20/seed1/train_$m.jsonl"); done
+for m in mha-jam mha-m mha-sam mha-jah; do CURVES+=("$m=$P20/seed0/train_$m.jsonl,$P20/seed1/train_$m.jsonl,$P20/seed2/train_$m.jsonl"); done
 .venv/bin/python scripts/val_curves.py "$P20/val_curves.png" "${CURVES[@]}"
 # the 4-epoch page's pooled seeds (committed; trained as that page says) beside these
 .venv/bin/python scripts/ablation_budgets.py "$P20/budgets.png" "$P20/budgets.md" \

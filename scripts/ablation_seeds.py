@@ -3,8 +3,9 @@ every seed's value, the mean and the sample standard deviation, and the variants
 and the first of ``--models`` head to head against each other one, on every Table I metric the
 pooled rows all have (lower is better on each): on how many its mean over the seeds is lower
 (and which it is not), on how many per seed, and per metric the paired difference (first minus
-other, seed by seed: its mean and sd over the seeds, and at how many seeds the first is lower).
-Writes a Markdown table and a JSON file.
+other, seed by seed: its mean and sd over the seeds, and at how many seeds the first is lower; in
+the JSON for every Table I metric, in the Markdown for the pooled ones). Writes a Markdown table
+and a JSON file.
 
     python scripts/ablation_seeds.py OUT.md OUT.json SEED=REPORT.json [SEED=REPORT.json ...] \
         [--models mha-jam,mha-m,mha-sam,mha-jah]
@@ -74,12 +75,16 @@ def head_to_head(seeds: dict[int, dict[str, dict[str, float]]], models: list[str
     """``models[0]`` against each other model: over the seeds both have, on every :data:`TABLE1`
     metric all their rows have, the metrics where its mean is lower ("wins", and "not": the rest),
     per seed how many it wins there, and per metric the paired difference ``models[0] - other``
-    ("paired": the mean and sd of the per-seed differences, and "lower_at", the seeds where
-    ``models[0]`` is lower): seed-to-seed noise common to both cancels there, so a difference
-    of one sign at every seed can stand out where the two means' sds overlap."""
+    ("paired": the mean and sd of the per-seed differences, "lower_at", the number of seeds where
+    ``models[0]`` is lower, and "n", the number of seeds compared): seed-to-seed noise common to
+    both cancels there, so a difference of one sign at every seed can stand out where the two
+    means' sds overlap."""
     first, out = models[0], {"model": models[0], "against": {}}
     for other in models[1:]:
         have = [s for s in sorted(seeds) if first in seeds[s] and other in seeds[s]]
+        if len(have) < 2:
+            raise SystemExit(f"ablation_seeds: {first!r} and {other!r} share {len(have)} seed(s); "
+                             "comparing them needs 2 or more")
         rows = [seeds[s][m] for s in have for m in (first, other)]
         ks = [k for k in TABLE1 if all(k in r for r in rows)]
         mean = {m: {k: statistics.mean(seeds[s][m][k] for s in have) for k in ks} for m in (first, other)}
@@ -94,7 +99,7 @@ def head_to_head(seeds: dict[int, dict[str, dict[str, float]]], models: list[str
 def paired(diffs: list[float]) -> dict:
     """The per-seed differences' mean, sample sd and how many are below zero."""
     return {"mean": statistics.mean(diffs), "sd": statistics.stdev(diffs), "lower_at": sum(d < 0 for d in diffs),
-            "seeds": len(diffs)}
+            "n": len(diffs)}
 
 
 def markdown(p: dict) -> str:
@@ -122,7 +127,7 @@ def markdown(p: dict) -> str:
                   "|---|" + "---|" * len(ks)]
         for other, d in h["against"].items():
             cells = [f"{d['paired'][k]['mean']:+.3f} ({d['paired'][k]['sd']:.3f}); "
-                     f"{d['paired'][k]['lower_at']} of {d['paired'][k]['seeds']}" for k in ks]
+                     f"{d['paired'][k]['lower_at']} of {d['paired'][k]['n']}" for k in ks]
             lines.append(f"| {other} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 

@@ -85,9 +85,9 @@ refit_ade scene-or05
 # their second seed (seed1/), and MHA-JAM (off-road) at the class's own lambda_or = 1, seed 0 (offroad/lambda1/; the two
 # weights compared on val in offroad/val/)
 for m in mha-jam mha-m mha-sam mha-jah; do train_once "scene-$m-s1" "$m" "${SCENE[@]}" --set seed=1; done
+train_once scene-or1 mha-jam-offroad "${SCENE[@]}"
 # and their third seed (seed2/)
 for m in mha-jam mha-m mha-sam mha-jah; do train_once "scene-$m-s2" "$m" "${SCENE[@]}" --set seed=2; done
-train_once scene-or1 mha-jam-offroad "${SCENE[@]}"
 MODELS=cv,oracle,mha-jam,mha-jam-offroad,mha-jam-mlp,mha-jam-offroad-mlp,mtp,multipath,covernet
 .venv/bin/jam evaluate --data "$DATA" --split test --models "$MODELS" \
   --runs "$RUNS" --device "$DEVICE" --out "$OUT"
@@ -143,6 +143,16 @@ for pair in "0:" "1:-s1" "2:-s2"; do
   eval_both "$P20/seed$seed" "$models"
   .venv/bin/jam evaluate --data "$DATA" --split val --device "$DEVICE" --out "$P20/seed$seed/val" --models "$models"
   for m in mha-jam mha-m mha-sam mha-jah; do cp "$RUNS/scene-$m$suffix/metrics.jsonl" "$P20/seed$seed/train_$m.jsonl"; done
+done
+# each seed's MHA-JAM without the surrounding agents (MHA-M, which reads none, as the control) and its attention
+# statistics on the first 2,000 test instances (agents/, agents/seed1/, agents/seed2/)
+for pair in "0::" "1:-s1:/seed1" "2:-s2:/seed2"; do
+  IFS=: read -r seed suffix sub <<< "$pair"
+  mkdir -p "$P20/agents$sub"
+  .venv/bin/python scripts/agent_reliance.py --data "$DATA" --out "$RUNS/scene-reliance$suffix" \
+    --models "$RUNS/scene-mha-jam$suffix,$RUNS/scene-mha-m$suffix"
+  cp "$RUNS/scene-reliance$suffix/agent_reliance.md" "$RUNS/scene-reliance$suffix/agent_reliance.json" "$P20/agents$sub/"
+  .venv/bin/python scripts/attention_stats.py --data "$DATA" --runs "$RUNS/scene-mha-jam$suffix" --out "$P20/agents$sub"
 done
 eval_both "$P20/offroad" "cv,$RUNS/scene-or05,$RUNS/scene-or05-refit-ade"
 for sub in "" /test_unseen /val; do

@@ -63,7 +63,7 @@ def test_ablation_seeds_paired_differences_cancel_the_common_seed_noise():
     d = p["head_to_head"]["against"]["b"]["paired"]["minADE_5"]
     assert d["mean"] == pytest.approx((-0.1 - 0.1 + 0.05) / 3)
     assert d["sd"] == pytest.approx(statistics.stdev([-0.1, -0.1, 0.05]))
-    assert (d["lower_at"], d["seeds"]) == (2, 3)
+    assert (d["lower_at"], d["n"]) == (2, 3)
     assert p["models"]["a"]["minADE_5"]["sd"] == pytest.approx(0.5)  # the means spread six times as much
     md = s.markdown(p)
     assert "| a minus | minADE_1 | minADE_5 |" in md
@@ -87,6 +87,9 @@ def test_ablation_seeds_errors_name_the_input(tmp_path):
         s.load([f"0={c}"])
     with pytest.raises(SystemExit, match="'mha-jam' is in 1 seed"):
         s.pool(s.load([f"0={a}"]), ["mha-jam"])
+    # each in two seeds, but only one of them shared: no paired difference to take
+    with pytest.raises(SystemExit, match="'a' and 'b' share 1 seed"):
+        s.pool({0: {"a": _row(1.0)}, 1: {"a": _row(1.0), "b": _row(1.0)}, 2: {"b": _row(1.0)}}, ["a", "b"])
 
 
 def _pooled(tmp_path, name: str, seeds: dict[int, dict[str, float]]) -> Path:

@@ -68,6 +68,15 @@ def test_ablation_seeds_paired_differences_cancel_the_common_seed_noise():
     md = s.markdown(p)
     assert "| a minus | minADE_1 | minADE_5 |" in md
     assert "| b | -0.050 (0.087); 2 of 3 | -0.050 (0.087); 2 of 3 |" in md
+    # a third model, a tie at one seed: each other model gets its own row, and a tie is not lower
+    for k in seeds:
+        seeds[k]["c"] = _row(seeds[k]["a"]["minADE_5"] - 0.2 * k)
+    p = s.pool(seeds, ["a", "b", "c"])
+    d = p["head_to_head"]["against"]["c"]["paired"]["minADE_5"]
+    assert d["mean"] == pytest.approx(0.2) and (d["lower_at"], d["n"]) == (0, 3)
+    assert p["head_to_head"]["against"]["b"]["paired"]["minADE_5"]["lower_at"] == 2
+    md = s.markdown(p)
+    assert "| c | +0.200 (0.200); 0 of 3 |" in md and "| b | -0.050 (0.087); 2 of 3 |" in md
 
 
 def test_ablation_seeds_errors_name_the_input(tmp_path):

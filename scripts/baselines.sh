@@ -82,12 +82,15 @@ SCENE=("${SCALED[@]}" --set model.classifier_norm=batch --set model.map_layers=s
 for m in mha-jam mha-m mha-sam mha-jah; do train_once "scene-$m" "$m" "${SCENE[@]}"; done
 train_once scene-or05 mha-jam-offroad "${SCENE[@]}" --set model.offroad_weight=0.5
 refit_ade scene-or05
-# their second seed (seed1/), and MHA-JAM (off-road) at the class's own lambda_or = 1, seed 0 (offroad/lambda1/; the two
-# weights compared on val in offroad/val/)
-for m in mha-jam mha-m mha-sam mha-jah; do train_once "scene-$m-s1" "$m" "${SCENE[@]}" --set seed=1; done
+# their further seeds (seed1/, seed2/: runs scene-VARIANT-sN; seed 0's are scene-VARIANT)
+SEEDS20=(0 1 2)
+seed_suffix() { if [ "$1" = 0 ]; then echo ""; else echo "-s$1"; fi; }
+for seed in "${SEEDS20[@]:1}"; do
+  for m in mha-jam mha-m mha-sam mha-jah; do train_once "scene-$m-s$seed" "$m" "${SCENE[@]}" --set seed="$seed"; done
+done
+# MHA-JAM (off-road) at the class's own lambda_or = 1, seed 0 (offroad/lambda1/; the two weights compared on val in
+# offroad/val/)
 train_once scene-or1 mha-jam-offroad "${SCENE[@]}"
-# and their third seed (seed2/)
-for m in mha-jam mha-m mha-sam mha-jah; do train_once "scene-$m-s2" "$m" "${SCENE[@]}" --set seed=2; done
 MODELS=cv,oracle,mha-jam,mha-jam-offroad,mha-jam-mlp,mha-jam-offroad-mlp,mtp,multipath,covernet
 .venv/bin/jam evaluate --data "$DATA" --split test --models "$MODELS" \
   --runs "$RUNS" --device "$DEVICE" --out "$OUT"
@@ -135,19 +138,16 @@ for pair in "or05-s1:seed1-rerun" "or05-s2:seed2" "or05:seed0-rerun"; do
   cp "$RUNS/$run-refit-ade/refit.json" "$RUNS/$run-refit-ade/metrics.jsonl" "$page/refit-ade/"
 done
 P20="$OUT/ablation-20epochs-scene-scaled-bn"
-# each seed's four runs (seed 0's named scene-VARIANT, seed N's scene-VARIANT-sN) on test, test_unseen and val
-for pair in "0:" "1:-s1" "2:-s2"; do
-  IFS=: read -r seed suffix <<< "$pair"
+# each seed's four runs on test, test_unseen and val; its MHA-JAM without the surrounding agents (MHA-M, which reads
+# none, as the control) and its attention statistics on the first 2,000 test instances (agents/, agents/seedN/)
+for seed in "${SEEDS20[@]}"; do
+  suffix=$(seed_suffix "$seed")
   models=cv
   for m in mha-jam mha-m mha-sam mha-jah; do models+=",$RUNS/scene-$m$suffix"; done
   eval_both "$P20/seed$seed" "$models"
   .venv/bin/jam evaluate --data "$DATA" --split val --device "$DEVICE" --out "$P20/seed$seed/val" --models "$models"
   for m in mha-jam mha-m mha-sam mha-jah; do cp "$RUNS/scene-$m$suffix/metrics.jsonl" "$P20/seed$seed/train_$m.jsonl"; done
-done
-# each seed's MHA-JAM without the surrounding agents (MHA-M, which reads none, as the control) and its attention
-# statistics on the first 2,000 test instances (agents/, agents/seed1/, agents/seed2/)
-for pair in "0::" "1:-s1:/seed1" "2:-s2:/seed2"; do
-  IFS=: read -r seed suffix sub <<< "$pair"
+  sub=${suffix:+/seed$seed}
   mkdir -p "$P20/agents$sub"
   .venv/bin/python scripts/agent_reliance.py --data "$DATA" --out "$RUNS/scene-reliance$suffix" \
     --models "$RUNS/scene-mha-jam$suffix,$RUNS/scene-mha-m$suffix"
@@ -156,11 +156,16 @@ for pair in "0::" "1:-s1:/seed1" "2:-s2:/seed2"; do
 done
 eval_both "$P20/offroad" "cv,$RUNS/scene-or05,$RUNS/scene-or05-refit-ade"
 for sub in "" /test_unseen /val; do
-  .venv/bin/python scripts/ablation_seeds.py "$P20/seeds${sub//\//-}.md" "$P20/seeds${sub//\//-}.json" \
-    "0=$P20/seed0$sub/table1.json" "1=$P20/seed1$sub/table1.json" "2=$P20/seed2$sub/table1.json"
+  reports=()
+  for seed in "${SEEDS20[@]}"; do reports+=("$seed=$P20/seed$seed$sub/table1.json"); done
+  .venv/bin/python scripts/ablation_seeds.py "$P20/seeds${sub//\//-}.md" "$P20/seeds${sub//\//-}.json" "${reports[@]}"
 done
 CURVES=()
-for m in mha-jam mha-m mha-sam mha-jah; do CURVES+=("$m=$P20/seed0/train_$m.jsonl,$P20/seed1/train_$m.jsonl,$P20/seed2/train_$m.jsonl"); done
+for m in mha-jam mha-m mha-sam mha-jah; do
+  logs=()
+  for seed in "${SEEDS20[@]}"; do logs+=("$P20/seed$seed/train_$m.jsonl"); done
+  CURVES+=("$m=$(IFS=,; echo "${logs[*]}")")
+done
 .venv/bin/python scripts/val_curves.py "$P20/val_curves.png" "${CURVES[@]}"
 # the 4-epoch page's pooled seeds (committed; trained as that page says) beside these
 .venv/bin/python scripts/ablation_budgets.py "$P20/budgets.png" "$P20/budgets.md" \

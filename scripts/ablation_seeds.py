@@ -111,7 +111,10 @@ def markdown(p: dict) -> str:
             cells.append(f"{vals} (mean {d[k]['mean']:.2f}, sd {d[k]['sd']:.2f})")
         n = len(next(iter(d.values()))["per_seed"])
         lines.append(f"| {m} | {n} | " + " | ".join(cells) + " |")
-    lines += ["", "Ranked by mean, best first:", ""]
+    have = {tuple(next(iter(d.values()))["per_seed"]) for d in p["models"].values()}
+    # a mean over other seeds is not comparable at the seeds' spread: say so where the sets differ
+    own = " (each over its own seeds, which differ: see the seeds column)" if len(have) > 1 else ""
+    lines += ["", f"Ranked by mean{own}, best first:", ""]
     lines += [f"- {k}: " + ", ".join(r) for k, r in p["ranking"].items()]
     h = p["head_to_head"]
     if h["against"]:

@@ -41,6 +41,14 @@ def test_ablation_seeds_pools_seeds_split_over_reports(tmp_path):
     assert h["metrics"] == ["minADE_1", "minADE_5", "minADE_10", "missrate_5_2", "offroad_rate"]
     assert h["wins"] == 0 and len(h["not"]) == 5 and h["wins_per_seed"] == {"0": 5, "1": 0}
     assert "| mha-m | 0 of 5 (not minADE_1" in s.markdown(p)
+    assert "Ranked by mean, best first" in s.markdown(p)  # the same seeds for both
+    # a third seed for mha-jam only: its mean is over other seeds than mha-m's, and the ranking says so
+    c = tmp_path / "c.json"
+    c.write_text(json.dumps({"mha-jam": _row(0.1)}))
+    p = s.pool(s.load([f"0={a}", f"1={b1}", f"1={b2}", f"2={c}"]), ["mha-jam", "mha-m"])
+    assert p["models"]["mha-jam"]["minADE_5"]["per_seed"] == {"0": 1.0, "1": 2.0, "2": 0.1}
+    assert p["head_to_head"]["against"]["mha-m"]["seeds"] == [0, 1]  # paired over the shared seeds only
+    assert "Ranked by mean (each over its own seeds, which differ: see the seeds column)" in s.markdown(p)
 
 
 def test_ablation_seeds_head_to_head_counts_every_table1_metric():

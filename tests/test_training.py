@@ -667,6 +667,100 @@ def test_ablate_trains_every_variant_and_head_count_resumes_and_reports(data, tm
         A.ablate(data, out, overrides={**sets, "model": {"modes": 4}}, heads=(2,), progress=False)
 
 
+def test_ablate_over_seeds_trains_each_seed_apart_pools_them_and_resumes(data, tmp_path, capsys):
+    import training.ablate as A
+
+    sets = {**TINY, "epochs": 1, "model": {"hidden": 16, "backbone": {"widths": [8, 8, 16]}}}
+    out = tmp_path / "abl"
+    variants = ("mha-jam", "mha-sam")
+    rep = A.ablate(data, out, overrides=sets, heads=(2, 16), variants=variants, seeds=(3, 0), workers=0,
+                   progress=False)
+    per = {s: json.loads((out / f"seed{s}" / "ablation.json").read_text()) for s in (0, 3)}
+    for s in (0, 3):  # each seed a whole ablation of its own, trained at that seed
+        assert sorted(p.name for p in (out / f"seed{s}" / "runs").iterdir()) == ["mha-jam", "mha-jam-L2", "mha-sam"]
+        cfg = json.loads((out / f"seed{s}" / "runs" / "mha-sam" / "config.json").read_text())
+        assert cfg["train_config"]["seed"] == s
+        assert set(per[s]["table1"]) == {"cv", *variants, "mha-jam-L2"}
+    assert rep["seeds"] == [0, 3]
+    j5 = rep["pooled"]["models"]["mha-jam"]["minADE_5"]
+    assert j5["per_seed"] == {"0": per[0]["table1"]["mha-jam"]["minADE_5"],
+                              "3": per[3]["table1"]["mha-jam"]["minADE_5"]}
+    assert j5["mean"] == pytest.approx(sum(j5["per_seed"].values()) / 2)
+    assert set(rep["pooled"]["head_to_head"]["against"]) == {"mha-sam"}
+    # the orderings cover the variants trained; each on the means, with the seeds it holds at
+    assert set(rep["orderings"]) == {*(f"mha-jam better than mha-sam on {k}" for k in A.ORDERING_METRICS),
+                                     "minADE_L falls as L grows"}
+    for what, o in rep["orderings"].items():
+        assert o["n"] == 2 and o["holds_at"] == sum(per[s]["orderings"][what] for s in (0, 3))
+    k = "minADE_10"
+    m = {v: rep["pooled"]["models"][v][k]["mean"] for v in variants}
+    assert rep["orderings"][f"mha-jam better than mha-sam on {k}"]["on_means"] == (m["mha-jam"] < m["mha-sam"])
+    L2 = rep["heads"][2]["minADE_L"]
+    assert L2["per_seed"] == {"0": per[0]["heads"]["2"]["minADE_L"], "3": per[3]["heads"]["2"]["minADE_L"]}
+    md = (out / "ablation.md").read_text()
+    assert "over 2 seeds" in md and "[seed 3](seed3/ablation.md)" in md and " of 2 seeds): minADE_L falls" in md
+    assert "| mha-jam minus |" in md  # the paired differences
+    # the figures of the variants present only, pooled and per seed
+    for d in (out, out / "seed0"):
+        assert (d / "ablation_context.png").stat().st_size > 0 and (d / "heads.png").stat().st_size > 0
+        assert not (d / "ablation_cues.png").exists() and not (d / "ablation_offroad.png").exists()
+        assert "ablation_cues.png" not in (d / "ablation.md").read_text()
+    # run again through the CLI: every run is kept, only evaluated and pooled again
+    stamps = {p: p.stat().st_mtime_ns for p in out.glob("seed*/runs/*/last.pt")}
+    argv = ["ablate", "--data", str(data), "--out", str(out), "--heads", "2,16", "--variants", "mha-jam,mha-sam",
+            "--seeds", "3,0", "--workers", "0", "--quiet"]
+    for kv in ("epochs=1", "batch_size=16", "max_train_batches=4", "max_val_batches=2", "warmup_steps=2",
+               "num_workers=0", "model.hidden=16", "model.backbone.widths=[8,8,16]"):
+        argv += ["--set", kv]
+    assert jam(argv) == 0
+    assert {p: p.stat().st_mtime_ns for p in out.glob("seed*/runs/*/last.pt")} == stamps and len(stamps) == 6
+    printed = capsys.readouterr().out
+    assert " of 2 seeds): mha-jam better than mha-sam on minADE_5" in printed and "pooled over seeds 3,0" in printed
+    # bad input is named
+    for kw, msg in (({"seeds": (0,)}, "--seeds must be 2 or more"), ({"seeds": (0, 0)}, "--seeds must be 2 or more"),
+                    ({"variants": ("mha-sam", "mha-m")}, "mha-jam among them"),
+                    ({"variants": ("mha-jam", "mha-x")}, "--variants must be distinct names"),
+                    ({"heads": (2, 2)}, "names an L twice")):
+        with pytest.raises(ValueError, match=msg):
+            A.ablate(data, out, overrides=sets, **{"seeds": (0, 3), **kw}, progress=False)
+    with pytest.raises(ValueError, match="seed is what --seeds varies"):
+        A.ablate(data, out, overrides={**sets, "seed": 1}, seeds=(0, 3), progress=False)
+
+
+def test_ablate_pools_the_orderings_on_the_means_and_counts_the_seeds_they_hold_at():
+    import training.ablate as A
+    from training.seeds import TABLE1
+
+    def report(jam, sam, off, ade_L):
+        t = {"cv": dict.fromkeys(TABLE1, 9.0), "mha-jam": dict.fromkeys(TABLE1, jam),
+             "mha-sam": dict.fromkeys(TABLE1, sam), "mha-jam-offroad": {**dict.fromkeys(TABLE1, 1.0),
+                                                                      "offroad_rate": off}}
+        heads = {L: {"minADE_L": a, "minFDE_L": 2 * a, "missrate_L_2": 0.5} for L, a in zip((1, 16), ade_L)}
+        t["mha-jam"]["offroad_rate"] = 0.1
+        orderings = {f"mha-jam better than mha-sam on {k}": jam < sam for k in A.ORDERING_METRICS}
+        orderings["minADE_L falls as L grows"] = ade_L[1] < ade_L[0]
+        orderings["off-road loss lowers the off-road rate"] = off < 0.1
+        return {"split": "test", "instances": 5, "table1": t, "heads": heads, "orderings": orderings,
+                "figures": ["ablation_context.png", "heads.png"]}
+
+    # JAM ahead of SAM by 0.3 at seed 0, behind by 0.1 at seed 1: ahead on the means, at 1 seed of 2;
+    # L = 16 below L = 1 at seed 0 only, and on the means; the off-road loss helps at both seeds
+    reps = {0: report(1.0, 1.3, 0.05, (2.0, 1.0)), 1: report(1.2, 1.1, 0.08, (1.0, 1.5))}
+    p = A._pooled_report(reps, ("mha-jam", "mha-sam", "mha-jam-offroad"), (1, 16))
+    o = p["orderings"]
+    assert o["mha-jam better than mha-sam on minADE_5"] == {"on_means": True, "holds_at": 1, "n": 2}
+    assert o["minADE_L falls as L grows"] == {"on_means": True, "holds_at": 1, "n": 2}
+    assert o["off-road loss lowers the off-road rate"] == {"on_means": True, "holds_at": 2, "n": 2}
+    assert p["heads"][16]["minADE_L"]["mean"] == pytest.approx(1.25)
+    reps[1] = report(1.2, 1.1, 0.2, (1.0, 3.5))  # now behind on the means; the off-road loss fails at seed 1
+    o = A._pooled_report(reps, ("mha-jam", "mha-sam", "mha-jam-offroad"), (1, 16))["orderings"]
+    assert o["minADE_L falls as L grows"] == {"on_means": False, "holds_at": 1, "n": 2}
+    assert o["off-road loss lowers the off-road rate"] == {"on_means": False, "holds_at": 1, "n": 2}
+    assert A.verdict(o["minADE_L falls as L grows"]) == "does not hold on the means (1 of 2 seeds)"
+    assert A.verdict({"on_means": True, "holds_at": 2, "n": 2}) == "holds at every seed (2 of 2 seeds)"
+    assert A.verdict({"on_means": True, "holds_at": 1, "n": 2}) == "holds on the means (1 of 2 seeds)"
+
+
 def test_visualize_draws_attention_figures(data, tmp_path):
     cfg = {"model": {"hidden": 16, "modes": 6, "backbone": {"widths": [8, 8, 16]}}}
     run = tmp_path / "mha"

@@ -14,6 +14,18 @@ report is written:
 * ``ablation_cues.png`` (MHA-A, MHA-M, MHA-JAM), ``ablation_context.png`` (MHA-SAM, MHA-JAM (JAH),
   MHA-JAM) and ``ablation_offroad.png`` (with and without the off-road loss): MinADE_k, MissRate_k,2
   and off-road rate against k, the layout of the paper's Fig. 3; ``heads.png``: Table II as a figure.
+
+``variants`` (``--variants``) trains a subset of the variants (``mha-jam`` always among them); the
+orderings and figures then cover the variants present.
+
+One seed cannot rank these variants on this benchmark (their gaps are within the seed-to-seed
+spread: ``results/nuscenes/ablation-20epochs-scene-scaled-bn/``). With ``seeds`` (``--seeds
+0,1,2``) the whole ablation is trained and evaluated once per seed, each into ``OUT/seed<S>/`` (a
+resumable ablation with its own report, as above), and pooled into ``OUT`` by
+:mod:`training.seeds`: ``ablation.md`` / ``ablation.json`` give each variant's mean and sd over the
+seeds, MHA-JAM head to head against each other variant (on the means, per seed, and the seed-by-seed
+paired differences), Table II's means, and each ordering on the means with the number of seeds it
+holds at; the figures are drawn from the seeds' mean curves.
 """
 
 from __future__ import annotations
@@ -26,7 +38,11 @@ from typing import Any
 from .config import TrainConfig, train_config
 from .datagen import _atomic_write_bytes
 
-__all__ = ["VARIANTS", "HEADS", "ablation_runs", "ablate"]
+__all__ = ["VARIANTS", "HEADS", "ablation_runs", "ablate", "verdict"]
+
+#: the variants MHA-JAM is set against in the paper's orderings, and the metrics they are checked on
+ORDERED_AGAINST = ("mha-sam", "mha-jah", "mha-a", "mha-m")
+ORDERING_METRICS = ("minADE_5", "minADE_10", "missrate_5_2", "offroad_rate")
 
 VARIANTS = ("mha-a", "mha-m", "mha-sam", "mha-jah", "mha-jam", "mha-jam-offroad")
 HEADS = (1, 4, 8, 12, 16, 20)
@@ -39,9 +55,10 @@ FIGURES = {"ablation_cues.png": ("mha-a", "mha-m", "mha-jam"),
            "ablation_offroad.png": ("mha-jam", "mha-jam-offroad")}
 
 
-def ablation_runs(heads: tuple[int, ...] = HEADS) -> list[tuple[str, str, dict[str, Any]]]:
+def ablation_runs(heads: tuple[int, ...] = HEADS, variants: tuple[str, ...] = VARIANTS
+                  ) -> list[tuple[str, str, dict[str, Any]]]:
     """The runs of the ablation: (run name, registered model, model overrides), each trained once."""
-    runs = [(v, v, {}) for v in VARIANTS]
+    runs = [(v, v, {}) for v in variants]
     runs += [(f"mha-jam-L{L}", "mha-jam", {"modes": L}) for L in heads if L != DEFAULT_HEADS]
     return runs
 
@@ -58,24 +75,66 @@ def _finished(run: Path, config: TrainConfig) -> bool:
 
 def ablate(data: str | os.PathLike, out: str | os.PathLike, *, config: str = "default",
            overrides: dict[str, Any] | None = None, device: str = "cpu", split: str = "test",
-           heads: tuple[int, ...] = HEADS, workers: int = 2, max_instances: int = 0,
+           heads: tuple[int, ...] = HEADS, variants: tuple[str, ...] = VARIANTS,
+           seeds: tuple[int, ...] | None = None, workers: int = 2, max_instances: int = 0,
            progress: bool = True) -> dict[str, Any]:
     """Train (or resume, or keep) every ablation run under ``out/runs`` with the training preset
     ``config`` plus ``overrides`` (as ``jam train --set``), evaluate them on ``split`` and write the
-    report into ``out``; returns the report dict."""
+    report into ``out``; returns the report dict. ``variants``: the variants trained (``mha-jam``
+    among them). ``seeds``: do all that once per seed, into ``out/seed<S>/``, and write the pooled
+    report into ``out`` (see the module docstring); returns the pooled report."""
+    heads, variants = tuple(heads), tuple(variants)
+    if not heads or any(not isinstance(L, int) or isinstance(L, bool) or L < 1 for L in heads):
+        raise ValueError(f"--heads must be positive integers, got {heads!r}")
+    if len(set(heads)) != len(heads):
+        raise ValueError(f"--heads names an L twice: {heads!r}")
+    unknown = [v for v in variants if v not in VARIANTS]
+    if unknown or len(set(variants)) != len(variants) or "mha-jam" not in variants:
+        raise ValueError(f"--variants must be distinct names among {', '.join(VARIANTS)}, mha-jam among them "
+                         f"(the model the others are set against), got {', '.join(variants) or 'none'}")
+    overrides = dict(overrides or {})
+    if seeds is None:
+        return _ablate_once(data, Path(out), config, overrides, device, split, heads, variants, workers,
+                            max_instances, progress)[0]
+    seeds = tuple(seeds)
+    if len(seeds) < 2 or len(set(seeds)) != len(seeds) or any(
+            not isinstance(x, int) or isinstance(x, bool) or x < 0 for x in seeds):
+        raise ValueError(f"--seeds must be 2 or more distinct integers >= 0 (pooling needs two), got {seeds!r}")
+    if "seed" in overrides:
+        raise ValueError(f"seed is what --seeds varies: leave it out of --set (got seed={overrides['seed']!r})")
+    out = Path(out)
+    reports, evals = {}, {}
+    for i, seed in enumerate(seeds):
+        if progress:
+            print(f"seed {seed} ({i + 1} of {len(seeds)}): {out / f'seed{seed}'}")
+        reports[seed], evals[seed] = _ablate_once(data, out / f"seed{seed}", config, {**overrides, "seed": seed},
+                                                  device, split, heads, variants, workers, max_instances,
+                                                  progress)
+    pooled = _pooled_report(reports, variants, heads)
+    curves = {n: {k: sum(evals[s]["curves"][_label(n, evals[s])][k] for s in seeds) / len(seeds)
+                  for k in evals[seeds[0]]["curves"][_label(n, evals[seeds[0]])]} for n in variants}
+    heads_mean = {L: {k: v["mean"] for k, v in d.items()} for L, d in pooled["heads"].items()}
+    _figures(out, curves, heads_mean, f"this benchmark, mean of {len(seeds)} seeds")
+    as_json = {**pooled, "heads": {str(L): v for L, v in pooled["heads"].items()}}
+    _atomic_write_bytes(out / "ablation.json", (json.dumps(as_json, indent=2) + "\n").encode())
+    _atomic_write_bytes(out / "ablation.md", _pooled_markdown(pooled).encode())
+    return pooled
+
+
+def _ablate_once(data, out: Path, config: str, overrides: dict[str, Any], device: str, split: str,
+                 heads: tuple[int, ...], variants: tuple[str, ...], workers: int, max_instances: int,
+                 progress: bool) -> tuple[dict[str, Any], dict[str, Any]]:
+    """One seed's ablation into ``out``: (its report, the evaluation's report)."""
     from .evaluate import KS, evaluate
     from .train import train
 
-    if not heads or any(not isinstance(L, int) or L < 1 for L in heads):
-        raise ValueError(f"--heads must be positive integers, got {heads!r}")
-    base = train_config(config, "mha-jam", **(overrides or {}))
+    base = train_config(config, "mha-jam", **overrides)
     if "modes" in base.model:
         raise ValueError("model.modes is what the sweep varies: leave it out of --set (use --heads)")
-    out = Path(out)
     runs_dir = out / "runs"
-    plan = ablation_runs(tuple(heads))
+    plan = ablation_runs(heads, variants)
     for i, (name, model, model_over) in enumerate(plan):
-        cfg = train_config(config, model, **{**(overrides or {}), "model": {**base.model, **model_over}})
+        cfg = train_config(config, model, **{**overrides, "model": {**base.model, **model_over}})
         run = runs_dir / name
         if _finished(run, cfg):
             if progress:
@@ -90,9 +149,9 @@ def ablate(data: str | os.PathLike, out: str | os.PathLike, *, config: str = "de
     ks = tuple(sorted(set(KS) | set(heads)))
     rep = evaluate(data, ["cv", *[str(runs_dir / n) for n in names]], out / "evaluation", split=split,
                    device=device, workers=workers, max_instances=max_instances, progress=progress, ks=ks)
-    report = _report(rep, names, tuple(heads))
+    report = _report(rep, names, heads)
     _write(out, report, rep)
-    return report
+    return report, rep
 
 
 def _label(run_name: str, rep: dict) -> str:
@@ -113,15 +172,94 @@ def _report(rep: dict, names: list[str], heads: tuple[int, ...]) -> dict[str, An
         c = curves["mha-jam" if L == DEFAULT_HEADS else f"mha-jam-L{L}"]
         sweep[L] = {"minADE_L": c[f"minADE_{L}"], "minFDE_L": c[f"minFDE_{L}"], "missrate_L_2": c[f"missrate_{L}_2"]}
     jam = table["mha-jam"]
-    keys = ("minADE_5", "minADE_10", "missrate_5_2", "offroad_rate")
     orderings = {f"mha-jam better than {v} on {k}": bool(jam[k] < table[v][k])
-                 for v in ("mha-sam", "mha-jah", "mha-a", "mha-m") for k in keys}
-    ade = [sweep[L]["minADE_L"] for L in heads]
-    orderings["minADE_L falls as L grows"] = bool(all(b < a for a, b in zip(ade, ade[1:], strict=False)))
-    orderings["off-road loss lowers the off-road rate"] = bool(
-        table["mha-jam-offroad"]["offroad_rate"] < jam["offroad_rate"])
+                 for v in ORDERED_AGAINST if v in table for k in ORDERING_METRICS}
+    if len(heads) > 1:
+        orderings["minADE_L falls as L grows"] = _falls(sweep, heads)
+    if "mha-jam-offroad" in table:
+        orderings["off-road loss lowers the off-road rate"] = bool(
+            table["mha-jam-offroad"]["offroad_rate"] < jam["offroad_rate"])
     return {"split": rep["split"], "instances": rep["instances"], "table1": table, "heads": sweep,
-            "orderings": orderings}
+            "orderings": orderings, "figures": _figure_names(table)}
+
+
+def _falls(sweep: dict, heads: tuple[int, ...]) -> bool:
+    """minADE_L falls strictly from each L of the sweep to the next larger one."""
+    ade = [sweep[L]["minADE_L"] for L in sorted(heads)]
+    return bool(all(b < a for a, b in zip(ade, ade[1:], strict=False)))
+
+
+def _figure_names(models) -> list[str]:
+    """The comparison figures of :data:`FIGURES` with at least two of their models among ``models``."""
+    return [f for f, ms in FIGURES.items() if sum(m in models for m in ms) >= 2] + ["heads.png"]
+
+
+def _pooled_report(reports: dict[int, dict], variants: tuple[str, ...], heads: tuple[int, ...]) -> dict[str, Any]:
+    """The seeds' reports pooled: the variants' Table I rows (:func:`training.seeds.pool`, MHA-JAM
+    head to head with the others), Table II's per-seed values, means and sds, and each ordering on
+    the means with the number of seeds it holds at."""
+    import statistics
+
+    from .seeds import pool
+
+    seeds = sorted(reports)
+    first = reports[seeds[0]]
+    models = ["mha-jam", *[v for v in variants if v != "mha-jam"]]
+    p = pool({s: reports[s]["table1"] for s in seeds}, models)
+    sweep = {L: {k: {"per_seed": {str(s): reports[s]["heads"][L][k] for s in seeds},
+                     "mean": statistics.mean(reports[s]["heads"][L][k] for s in seeds),
+                     "sd": statistics.stdev(reports[s]["heads"][L][k] for s in seeds)}
+                 for k in first["heads"][L]} for L in heads}
+    mean = {m: {k: d["mean"] for k, d in p["models"][m].items()} for m in models}
+    orderings: dict[str, dict[str, Any]] = {}
+    for v in ORDERED_AGAINST:
+        if v in mean:
+            for k in ORDERING_METRICS:
+                orderings[f"mha-jam better than {v} on {k}"] = {
+                    "on_means": bool(mean["mha-jam"][k] < mean[v][k]),
+                    "holds_at": p["head_to_head"]["against"][v]["paired"][k]["lower_at"], "n": len(seeds)}
+    for what in first["orderings"]:
+        if what.startswith("mha-jam better than"):
+            continue
+        on_means = (_falls({L: {"minADE_L": d["minADE_L"]["mean"]} for L, d in sweep.items()}, heads)
+                    if what == "minADE_L falls as L grows" else
+                    bool(mean["mha-jam-offroad"]["offroad_rate"] < mean["mha-jam"]["offroad_rate"]))
+        orderings[what] = {"on_means": on_means, "holds_at": sum(reports[s]["orderings"][what] for s in seeds),
+                           "n": len(seeds)}
+    return {"split": first["split"], "instances": first["instances"], "seeds": seeds, "pooled": p,
+            "heads": sweep, "orderings": orderings, "figures": first["figures"]}
+
+
+def verdict(ordering: bool | dict[str, Any], bold: bool = False) -> str:
+    """How an ordering of a report came out: one seed's (a bool) or pooled over seeds (a dict)."""
+    no = "**does not hold**" if bold else "does not hold"
+    if not isinstance(ordering, dict):
+        return "holds" if ordering else no
+    o = ordering
+    v = ("holds at every seed" if o["holds_at"] == o["n"] else
+         "holds on the means" if o["on_means"] else f"{no} on the means")
+    return f"{v} ({o['holds_at']} of {o['n']} seeds)"
+
+
+def _pooled_markdown(report: dict) -> str:
+    from .seeds import markdown
+
+    seeds, Ls = report["seeds"], list(report["heads"])
+    lines = [f"# Ablations of MHA-JAM over {len(seeds)} seeds: {report['split']} split "
+             f"({report['instances']} instances)", "",
+             "Each seed's own report: " + ", ".join(f"[seed {s}](seed{s}/ablation.md)" for s in seeds)
+             + ". Values per seed in seed order, then the mean and the sample sd over the seeds.", "",
+             markdown(report["pooled"]).rstrip("\n"), "",
+             "## Table II: the number of attention heads L, mean (sd) over the seeds", "",
+             "| L | " + " | ".join(map(str, Ls)) + " |", "|---|" + "---:|" * len(Ls)]
+    for key, title in (("minADE_L", "MinADE_L"), ("minFDE_L", "MinFDE_L"), ("missrate_L_2", "MissRate_L,2")):
+        lines.append(f"| {title} | " + " | ".join(f"{report['heads'][L][key]['mean']:.2f} "
+                                                  f"({report['heads'][L][key]['sd']:.2f})" for L in Ls) + " |")
+    lines += ["", "## The paper's orderings: on the means, and at how many seeds", ""]
+    for what, o in report["orderings"].items():
+        lines.append(f"- {verdict(o, bold=True)}: {what}")
+    lines += [""] + [f"![{f[:-4]}]({f})\n" for f in report["figures"]]
+    return "\n".join(lines)
 
 
 def _markdown(report: dict) -> str:
@@ -144,32 +282,36 @@ def _markdown(report: dict) -> str:
         for key, title in (("minADE_L", "MinADE_L"), ("minFDE_L", "MinFDE_L"), ("missrate_L_2", "MissRate_L,2")):
             lines.append(f"| {title} | " + " | ".join(f"{PAPER_TABLE2[key][paper[L]]:.2f}" for L in Ls) + " |")
     lines += ["", "## The paper's orderings", ""]
-    lines += [f"- {'holds' if ok else '**does not hold**'}: {what}" for what, ok in report["orderings"].items()]
-    lines += ["", "![input cues](ablation_cues.png)", "", "![context](ablation_context.png)", "",
-              "![off-road loss](ablation_offroad.png)", "", "![heads](heads.png)", ""]
+    lines += [f"- {verdict(ok, bold=True)}: {what}" for what, ok in report["orderings"].items()]
+    lines += [""] + [f"![{f[:-4]}]({f})\n" for f in report["figures"]]
     return "\n".join(lines)
 
 
-def _write(out: Path, report: dict, rep: dict) -> None:
+def _figures(out: Path, curves: dict[str, dict[str, float]], heads: dict[int, dict[str, float]], label: str) -> None:
+    """The comparison figures of the variants present (``curves``: run name -> curve) and heads.png
+    (``heads``: L -> minADE_L, minFDE_L, missrate_L_2), as ``label``, beside the paper's Table II."""
     from .evaluate import KS
     from .media import write_png
     from .plots import line_panels
 
     out.mkdir(parents=True, exist_ok=True)
     panels = [("MinADE_k (m)", "minADE_{}"), ("MissRate_k,2", "missrate_{}_2"), ("Off-road rate (top k)", "offroad_{}")]
-    for fname, models in FIGURES.items():
-        series = {m: rep["curves"][_label(m, rep)] for m in models}
-        write_png(out / fname, line_panels(panels, series, KS))
-    heads = report["heads"]
-    Ls = [int(L) for L in heads]
-    series = {"this benchmark": {f"{k}_{L}": heads[L][k] for L in Ls for k in heads[Ls[0]]}}
+    for fname in _figure_names(curves):
+        if fname in FIGURES:
+            write_png(out / fname, line_panels(panels, {m: curves[m] for m in FIGURES[fname] if m in curves}, KS))
+    Ls = sorted(int(L) for L in heads)
+    series = {label: {f"{k}_{L}": heads[L][k] for L in Ls for k in heads[Ls[0]]}}
     if all(L in PAPER_TABLE2["L"] for L in Ls):
         series["paper (nuScenes)"] = {f"{k}_{L}": PAPER_TABLE2[k][PAPER_TABLE2["L"].index(L)]
                                       for L in Ls for k in ("minADE_L", "minFDE_L", "missrate_L_2")}
     img = line_panels([("MinADE_L (m)", "minADE_L_{}"), ("MinFDE_L (m)", "minFDE_L_{}"),
                        ("MissRate_L,2", "missrate_L_2_{}")], series, Ls, xlabel="L")
     write_png(out / "heads.png", img)
-    as_json = {**report, "heads": {str(L): v for L, v in heads.items()}}
+
+
+def _write(out: Path, report: dict, rep: dict) -> None:
+    curves = {m: rep["curves"][_label(m, rep)] for m in report["table1"] if m != "cv"}
+    _figures(out, curves, report["heads"], "this benchmark")
+    as_json = {**report, "heads": {str(L): v for L, v in report["heads"].items()}}
     _atomic_write_bytes(out / "ablation.json", (json.dumps(as_json, indent=2) + "\n").encode())
     _atomic_write_bytes(out / "ablation.md", _markdown(report).encode())
-

@@ -167,18 +167,25 @@ def _train(args: argparse.Namespace) -> int:
 
 
 def _ablate(args: argparse.Namespace) -> int:
-    from .ablate import ablate
+    from .ablate import VARIANTS, ablate, verdict
 
-    try:
-        heads = tuple(int(x) for x in args.heads.split(","))
-    except ValueError as e:
-        raise ValueError(f"--heads must be comma-separated integers, got {args.heads!r}") from e
+    def ints(flag: str, text: str) -> tuple[int, ...]:
+        try:
+            return tuple(int(x) for x in text.split(","))
+        except ValueError as e:
+            raise ValueError(f"{flag} must be comma-separated integers, got {text!r}") from e
+
+    heads = ints("--heads", args.heads)
+    seeds = ints("--seeds", args.seeds) if args.seeds is not None else None
+    variants = VARIANTS if args.variants is None else tuple(v.strip() for v in args.variants.split(",") if v.strip())
     rep = ablate(args.data, args.out, config=args.config, overrides=_parse_sets(args.set), device=args.device,
-                 split=args.split, heads=heads, workers=args.workers, max_instances=args.max_instances,
-                 progress=not args.quiet)
+                 split=args.split, heads=heads, variants=variants, seeds=seeds, workers=args.workers,
+                 max_instances=args.max_instances, progress=not args.quiet)
     for what, ok in rep["orderings"].items():
-        print(f"{'holds' if ok else 'does not hold'}: {what}")
-    print(f"wrote {args.out}/ablation.md, ablation.json and figures (runs in {args.out}/runs)")
+        print(f"{verdict(ok)}: {what}")
+    where = (f"pooled over seeds {args.seeds}; each seed's runs and report in {args.out}/seed<S>" if seeds
+             else f"runs in {args.out}/runs")
+    print(f"wrote {args.out}/ablation.md, ablation.json and figures ({where})")
     return 0
 
 
@@ -362,7 +369,12 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--out", required=True, help="report folder (runs go to OUT/runs; a half-done sweep resumes)")
     a.add_argument("--config", default="default", help="training preset or JSON file, as jam train")
     a.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a TrainConfig field, as jam train")
-    a.add_argument("--heads", default="1,4,8,12,16,20", help="the L of the heads sweep")
+    a.add_argument("--heads", default="1,4,8,12,16,20", help="the L of the heads sweep (16 alone: no sweep)")
+    a.add_argument("--variants", default=None, help="the variants trained, comma-separated, mha-jam among them "
+                   "(default: all six, mha-a, mha-m, mha-sam, mha-jah, mha-jam, mha-jam-offroad)")
+    a.add_argument("--seeds", default=None, help="e.g. 0,1,2: the whole ablation once per seed, into OUT/seed<S>, "
+                   "pooled in OUT/ablation.md (means, sds, seed-by-seed differences); without it, one run "
+                   "per variant at the config's seed")
     a.add_argument("--split", default="test", help="the split evaluated")
     a.add_argument("--device", default="cpu")
     a.add_argument("--workers", type=int, default=2, help="DataLoader worker processes of the evaluation")

@@ -665,6 +665,16 @@ def test_ablate_trains_every_variant_and_head_count_resumes_and_reports(data, tm
     assert "Table II" in (out / "ablation.md").read_text()
     with pytest.raises(ValueError, match="model.modes"):
         A.ablate(data, out, overrides={**sets, "model": {"modes": 4}}, heads=(2,), progress=False)
+    # the same folder with two variants and no L sweep: kept runs, an ordering only where the variants make one,
+    # and no figure of variants not trained left behind
+    rep = A.ablate(data, out, overrides=sets, heads=(16,), variants=("mha-jam", "mha-jam-offroad"), workers=0,
+                   progress=False)
+    assert {p.parent.name: p.stat().st_mtime_ns for p in (out / "runs").glob("*/last.pt")
+            if p.parent.name in done} == done
+    assert list(rep["orderings"]) == ["off-road loss lowers the off-road rate"]
+    assert rep["figures"] == ["ablation_offroad.png"] and set(rep["table1"]) == {"cv", "mha-jam", "mha-jam-offroad"}
+    assert not (out / "ablation_cues.png").exists() and (out / "ablation_offroad.png").is_file()
+    assert "ablation_cues" not in (out / "ablation.md").read_text()
 
 
 def test_ablate_over_seeds_trains_each_seed_apart_pools_them_and_resumes(data, tmp_path, capsys):
@@ -686,6 +696,9 @@ def test_ablate_over_seeds_trains_each_seed_apart_pools_them_and_resumes(data, t
     assert j5["per_seed"] == {"0": per[0]["table1"]["mha-jam"]["minADE_5"],
                               "3": per[3]["table1"]["mha-jam"]["minADE_5"]}
     assert j5["mean"] == pytest.approx(sum(j5["per_seed"].values()) / 2)
+    a, b = j5["per_seed"].values()
+    assert j5["sd"] == pytest.approx(abs(a - b) / 2 ** 0.5)  # the sample sd of two
+    assert json.loads((out / "ablation.json").read_text())["pooled"]["models"]["mha-jam"]["minADE_5"] == j5
     assert set(rep["pooled"]["head_to_head"]["against"]) == {"mha-sam"}
     # the orderings cover the variants trained; each on the means, with the seeds it holds at
     assert set(rep["orderings"]) == {*(f"mha-jam better than mha-sam on {k}" for k in A.ORDERING_METRICS),
@@ -717,7 +730,20 @@ def test_ablate_over_seeds_trains_each_seed_apart_pools_them_and_resumes(data, t
     printed = capsys.readouterr().out
     assert " of 2 seeds): mha-jam better than mha-sam on minADE_5" in printed and "pooled over seeds 3,0" in printed
     # bad input is named
+    for bad, msg in ((["--seeds", "0,a"], "--seeds must be comma-separated integers"),
+                     (["--variants", "mha-jam,,mha-sam"], "got 'mha-jam', '', 'mha-sam'")):
+        assert jam([*argv, *bad]) == 2
+        assert msg in capsys.readouterr().err
+    cfg_file = tmp_path / "seeded.json"
+    cfg_file.write_text(json.dumps({"seed": 4}))
+    with pytest.raises(ValueError, match=r"--config .*seeded.json sets seed=4"):
+        A.ablate(data, out, config=str(cfg_file), overrides=sets, seeds=(0, 3), progress=False)
+    with pytest.raises(ValueError, match="holds an ablation pooled over seeds"):  # one seed into a pooled folder
+        A.ablate(data, out, overrides=sets, progress=False)
+    with pytest.raises(ValueError, match="holds a single-seed ablation"):
+        A.ablate(data, out / "seed0", overrides=sets, seeds=(0, 3), progress=False)
     for kw, msg in (({"seeds": (0,)}, "--seeds must be 2 or more"), ({"seeds": (0, 0)}, "--seeds must be 2 or more"),
+                    ({"seeds": (0, -1)}, "--seeds must be 2 or more"), ({"seeds": (0, True)}, "--seeds must be"),
                     ({"variants": ("mha-sam", "mha-m")}, "mha-jam among them"),
                     ({"variants": ("mha-jam", "mha-x")}, "--variants must be distinct names"),
                     ({"heads": (2, 2)}, "names an L twice")):
@@ -735,7 +761,8 @@ def test_ablate_pools_the_orderings_on_the_means_and_counts_the_seeds_they_hold_
         t = {"cv": dict.fromkeys(TABLE1, 9.0), "mha-jam": dict.fromkeys(TABLE1, jam),
              "mha-sam": dict.fromkeys(TABLE1, sam), "mha-jam-offroad": {**dict.fromkeys(TABLE1, 1.0),
                                                                       "offroad_rate": off}}
-        heads = {L: {"minADE_L": a, "minFDE_L": 2 * a, "missrate_L_2": 0.5} for L, a in zip((1, 16), ade_L)}
+        heads = {L: {"minADE_L": a, "minFDE_L": 2 * a, "missrate_L_2": 0.5}
+                 for L, a in zip((1, 16), ade_L, strict=True)}
         t["mha-jam"]["offroad_rate"] = 0.1
         orderings = {f"mha-jam better than mha-sam on {k}": jam < sam for k in A.ORDERING_METRICS}
         orderings["minADE_L falls as L grows"] = ade_L[1] < ade_L[0]

@@ -35,7 +35,7 @@ import os
 from pathlib import Path
 from typing import Any
 
-from .config import TrainConfig, train_config
+from .config import TrainConfig, config_fields, train_config
 from .datagen import _atomic_write_bytes
 
 __all__ = ["VARIANTS", "HEADS", "ablation_runs", "ablate", "verdict"]
@@ -53,6 +53,11 @@ PAPER_TABLE2 = {"L": HEADS, "minADE_L": (3.48, 1.72, 1.26, 1.13, 1.02, 1.00),
 FIGURES = {"ablation_cues.png": ("mha-a", "mha-m", "mha-jam"),
            "ablation_context.png": ("mha-sam", "mha-jah", "mha-jam"),
            "ablation_offroad.png": ("mha-jam", "mha-jam-offroad")}
+#: each figure's alt text in ablation.md
+FIGURE_TITLES = {"ablation_cues.png": "input cues", "ablation_context.png": "context",
+                 "ablation_offroad.png": "off-road loss", "heads.png": "heads"}
+#: Table II's rows: (key, title)
+TABLE2_ROWS = (("minADE_L", "MinADE_L"), ("minFDE_L", "MinFDE_L"), ("missrate_L_2", "MissRate_L,2"))
 
 
 def ablation_runs(heads: tuple[int, ...] = HEADS, variants: tuple[str, ...] = VARIANTS
@@ -83,7 +88,7 @@ def ablate(data: str | os.PathLike, out: str | os.PathLike, *, config: str = "de
     report into ``out``; returns the report dict. ``variants``: the variants trained (``mha-jam``
     among them). ``seeds``: do all that once per seed, into ``out/seed<S>/``, and write the pooled
     report into ``out`` (see the module docstring); returns the pooled report."""
-    heads, variants = tuple(heads), tuple(variants)
+    heads, variants, out = tuple(heads), tuple(variants), Path(out)
     if not heads or any(not isinstance(L, int) or isinstance(L, bool) or L < 1 for L in heads):
         raise ValueError(f"--heads must be positive integers, got {heads!r}")
     if len(set(heads)) != len(heads):
@@ -91,18 +96,24 @@ def ablate(data: str | os.PathLike, out: str | os.PathLike, *, config: str = "de
     unknown = [v for v in variants if v not in VARIANTS]
     if unknown or len(set(variants)) != len(variants) or "mha-jam" not in variants:
         raise ValueError(f"--variants must be distinct names among {', '.join(VARIANTS)}, mha-jam among them "
-                         f"(the model the others are set against), got {', '.join(variants) or 'none'}")
+                         f"(the model the others are set against), got {', '.join(map(repr, variants)) or 'none'}")
     overrides = dict(overrides or {})
     if seeds is None:
-        return _ablate_once(data, Path(out), config, overrides, device, split, heads, variants, workers,
+        if any(out.glob("seed*/ablation.json")):
+            raise ValueError(f"{out} holds an ablation pooled over seeds ({out}/seed<S>/): run it with --seeds, "
+                             "or give another --out")
+        return _ablate_once(data, out, config, overrides, device, split, heads, variants, workers,
                             max_instances, progress)[0]
     seeds = tuple(seeds)
     if len(seeds) < 2 or len(set(seeds)) != len(seeds) or any(
             not isinstance(x, int) or isinstance(x, bool) or x < 0 for x in seeds):
         raise ValueError(f"--seeds must be 2 or more distinct integers >= 0 (pooling needs two), got {seeds!r}")
-    if "seed" in overrides:
-        raise ValueError(f"seed is what --seeds varies: leave it out of --set (got seed={overrides['seed']!r})")
-    out = Path(out)
+    for where, fields in (("--set", overrides), (f"--config {config}", config_fields(config, "mha-jam"))):
+        if "seed" in fields:
+            raise ValueError(f"seed is what --seeds varies: {where} sets seed={fields['seed']!r}; leave it out")
+    if (out / "runs").is_dir():
+        raise ValueError(f"{out} holds a single-seed ablation ({out}/runs); the seeds' runs go to {out}/seed<S>/: "
+                         "give another --out")
     reports, evals = {}, {}
     for i, seed in enumerate(seeds):
         if progress:
@@ -111,13 +122,13 @@ def ablate(data: str | os.PathLike, out: str | os.PathLike, *, config: str = "de
                                                   device, split, heads, variants, workers, max_instances,
                                                   progress)
     pooled = _pooled_report(reports, variants, heads)
-    curves = {n: {k: sum(evals[s]["curves"][_label(n, evals[s])][k] for s in seeds) / len(seeds)
-                  for k in evals[seeds[0]]["curves"][_label(n, evals[seeds[0]])]} for n in variants}
+    curves = {}
+    for n in variants:  # each variant's curves, averaged over the seeds
+        per = [evals[s]["curves"][_label(n, evals[s])] for s in seeds]
+        curves[n] = {k: sum(c[k] for c in per) / len(per) for k in per[0]}
     heads_mean = {L: {k: v["mean"] for k, v in d.items()} for L, d in pooled["heads"].items()}
     _figures(out, curves, heads_mean, f"this benchmark, mean of {len(seeds)} seeds")
-    as_json = {**pooled, "heads": {str(L): v for L, v in pooled["heads"].items()}}
-    _atomic_write_bytes(out / "ablation.json", (json.dumps(as_json, indent=2) + "\n").encode())
-    _atomic_write_bytes(out / "ablation.md", _pooled_markdown(pooled).encode())
+    _write_report(out, pooled, _pooled_markdown(pooled))
     return pooled
 
 
@@ -150,7 +161,9 @@ def _ablate_once(data, out: Path, config: str, overrides: dict[str, Any], device
     rep = evaluate(data, ["cv", *[str(runs_dir / n) for n in names]], out / "evaluation", split=split,
                    device=device, workers=workers, max_instances=max_instances, progress=progress, ks=ks)
     report = _report(rep, names, heads)
-    _write(out, report, rep)
+    curves = {m: rep["curves"][_label(m, rep)] for m in names}
+    _figures(out, curves, report["heads"], "this benchmark")
+    _write_report(out, report, _markdown(report))
     return report, rep
 
 
@@ -168,64 +181,54 @@ def _report(rep: dict, names: list[str], heads: tuple[int, ...]) -> dict[str, An
     table = {n: rep["table1"][_label(n, rep)] for n in names}
     table["cv"] = rep["table1"]["cv"]
     sweep = {}
-    for L in heads:
+    for L in sorted(heads):
         c = curves["mha-jam" if L == DEFAULT_HEADS else f"mha-jam-L{L}"]
         sweep[L] = {"minADE_L": c[f"minADE_{L}"], "minFDE_L": c[f"minFDE_{L}"], "missrate_L_2": c[f"missrate_{L}_2"]}
-    jam = table["mha-jam"]
-    orderings = {f"mha-jam better than {v} on {k}": bool(jam[k] < table[v][k])
-                 for v in ORDERED_AGAINST if v in table for k in ORDERING_METRICS}
-    if len(heads) > 1:
-        orderings["minADE_L falls as L grows"] = _falls(sweep, heads)
-    if "mha-jam-offroad" in table:
-        orderings["off-road loss lowers the off-road rate"] = bool(
-            table["mha-jam-offroad"]["offroad_rate"] < jam["offroad_rate"])
     return {"split": rep["split"], "instances": rep["instances"], "table1": table, "heads": sweep,
-            "orderings": orderings, "figures": _figure_names(table)}
+            "orderings": _orderings(table, sweep), "figures": _figure_names(table)}
 
 
-def _falls(sweep: dict, heads: tuple[int, ...]) -> bool:
-    """minADE_L falls strictly from each L of the sweep to the next larger one."""
-    ade = [sweep[L]["minADE_L"] for L in sorted(heads)]
-    return bool(all(b < a for a, b in zip(ade, ade[1:], strict=False)))
+def _orderings(table: dict[str, dict[str, float]], sweep: dict[int, dict[str, float]]) -> dict[str, bool]:
+    """The paper's orderings that the variants in ``table`` (Table I rows) and the L of ``sweep``
+    (Table II) can show: MHA-JAM below each other variant on :data:`ORDERING_METRICS`, minADE_L
+    falling strictly from each L to the next larger one (with 2 L or more), and the off-road loss
+    lowering the off-road rate."""
+    jam = table["mha-jam"]
+    out = {f"mha-jam better than {v} on {k}": bool(jam[k] < table[v][k])
+           for v in ORDERED_AGAINST if v in table for k in ORDERING_METRICS}
+    if len(sweep) > 1:
+        ade = [sweep[L]["minADE_L"] for L in sorted(sweep)]
+        out["minADE_L falls as L grows"] = bool(all(b < a for a, b in zip(ade, ade[1:], strict=False)))
+    if "mha-jam-offroad" in table:
+        out["off-road loss lowers the off-road rate"] = bool(table["mha-jam-offroad"]["offroad_rate"]
+                                                              < jam["offroad_rate"])
+    return out
 
 
 def _figure_names(models) -> list[str]:
     """The comparison figures of :data:`FIGURES` with at least two of their models among ``models``."""
-    return [f for f, ms in FIGURES.items() if sum(m in models for m in ms) >= 2] + ["heads.png"]
+    return [f for f, ms in FIGURES.items() if sum(m in models for m in ms) >= 2]
 
 
 def _pooled_report(reports: dict[int, dict], variants: tuple[str, ...], heads: tuple[int, ...]) -> dict[str, Any]:
     """The seeds' reports pooled: the variants' Table I rows (:func:`training.seeds.pool`, MHA-JAM
-    head to head with the others), Table II's per-seed values, means and sds, and each ordering on
-    the means with the number of seeds it holds at."""
+    head to head with the others), Table II's per-seed values, means and sds, and each ordering
+    (:func:`_orderings`) on the means, with the number of seeds it holds at."""
     import statistics
 
-    from .seeds import pool
+    from .seeds import pool, summary
 
     seeds = sorted(reports)
     first = reports[seeds[0]]
     models = ["mha-jam", *[v for v in variants if v != "mha-jam"]]
     p = pool({s: reports[s]["table1"] for s in seeds}, models)
-    sweep = {L: {k: {"per_seed": {str(s): reports[s]["heads"][L][k] for s in seeds},
-                     "mean": statistics.mean(reports[s]["heads"][L][k] for s in seeds),
-                     "sd": statistics.stdev(reports[s]["heads"][L][k] for s in seeds)}
-                 for k in first["heads"][L]} for L in heads}
-    mean = {m: {k: d["mean"] for k, d in p["models"][m].items()} for m in models}
-    orderings: dict[str, dict[str, Any]] = {}
-    for v in ORDERED_AGAINST:
-        if v in mean:
-            for k in ORDERING_METRICS:
-                orderings[f"mha-jam better than {v} on {k}"] = {
-                    "on_means": bool(mean["mha-jam"][k] < mean[v][k]),
-                    "holds_at": p["head_to_head"]["against"][v]["paired"][k]["lower_at"], "n": len(seeds)}
-    for what in first["orderings"]:
-        if what.startswith("mha-jam better than"):
-            continue
-        on_means = (_falls({L: {"minADE_L": d["minADE_L"]["mean"]} for L, d in sweep.items()}, heads)
-                    if what == "minADE_L falls as L grows" else
-                    bool(mean["mha-jam-offroad"]["offroad_rate"] < mean["mha-jam"]["offroad_rate"]))
-        orderings[what] = {"on_means": on_means, "holds_at": sum(reports[s]["orderings"][what] for s in seeds),
-                           "n": len(seeds)}
+    sweep = {L: {k: summary({s: reports[s]["heads"][L][k] for s in seeds}) for k in first["heads"][L]}
+             for L in sorted(heads)}
+    means = {m: {k: statistics.mean(reports[s]["table1"][m][k] for s in seeds) for k in first["table1"][m]}
+             for m in models}
+    on_means = _orderings(means, {L: {k: d["mean"] for k, d in row.items()} for L, row in sweep.items()})
+    orderings = {what: {"on_means": ok, "holds_at": sum(reports[s]["orderings"][what] for s in seeds),
+                        "n": len(seeds)} for what, ok in on_means.items()}
     return {"split": first["split"], "instances": first["instances"], "seeds": seeds, "pooled": p,
             "heads": sweep, "orderings": orderings, "figures": first["figures"]}
 
@@ -241,25 +244,33 @@ def verdict(ordering: bool | dict[str, Any], bold: bool = False) -> str:
     return f"{v} ({o['holds_at']} of {o['n']} seeds)"
 
 
+def _table2(heads: dict, cell, title: str) -> list[str]:
+    """Table II as Markdown lines: one column per L, a row per :data:`TABLE2_ROWS`, ``cell(L, key)``."""
+    Ls = sorted(heads)
+    return ["", title, "", "| L | " + " | ".join(map(str, Ls)) + " |", "|---|" + "---:|" * len(Ls),
+            *[f"| {name} | " + " | ".join(cell(L, key) for L in Ls) + " |" for key, name in TABLE2_ROWS]]
+
+
+def _tail(report: dict, title: str) -> list[str]:
+    """The orderings and the figures' links, as Markdown lines."""
+    lines = ["", title, ""]
+    lines += [f"- {verdict(ok, bold=True)}: {what}" for what, ok in report["orderings"].items()] or [
+        "- none: the variants trained hold no pair that the paper orders"]
+    return lines + [""] + [f"![{FIGURE_TITLES[f]}]({f})\n" for f in [*report["figures"], "heads.png"]]
+
+
 def _pooled_markdown(report: dict) -> str:
     from .seeds import markdown
 
-    seeds, Ls = report["seeds"], list(report["heads"])
+    seeds, heads = report["seeds"], report["heads"]
     lines = [f"# Ablations of MHA-JAM over {len(seeds)} seeds: {report['split']} split "
              f"({report['instances']} instances)", "",
              "Each seed's own report: " + ", ".join(f"[seed {s}](seed{s}/ablation.md)" for s in seeds)
              + ". Values per seed in seed order, then the mean and the sample sd over the seeds.", "",
-             markdown(report["pooled"]).rstrip("\n"), "",
-             "## Table II: the number of attention heads L, mean (sd) over the seeds", "",
-             "| L | " + " | ".join(map(str, Ls)) + " |", "|---|" + "---:|" * len(Ls)]
-    for key, title in (("minADE_L", "MinADE_L"), ("minFDE_L", "MinFDE_L"), ("missrate_L_2", "MissRate_L,2")):
-        lines.append(f"| {title} | " + " | ".join(f"{report['heads'][L][key]['mean']:.2f} "
-                                                  f"({report['heads'][L][key]['sd']:.2f})" for L in Ls) + " |")
-    lines += ["", "## The paper's orderings: on the means, and at how many seeds", ""]
-    for what, o in report["orderings"].items():
-        lines.append(f"- {verdict(o, bold=True)}: {what}")
-    lines += [""] + [f"![{f[:-4]}]({f})\n" for f in report["figures"]]
-    return "\n".join(lines)
+             markdown(report["pooled"]).rstrip("\n")]
+    lines += _table2(heads, lambda L, k: f"{heads[L][k]['mean']:.2f} ({heads[L][k]['sd']:.2f})",
+                     "## Table II: the number of attention heads L, mean (sd) over the seeds")
+    return "\n".join(lines + _tail(report, "## The paper's orderings: on the means, and at how many seeds"))
 
 
 def _markdown(report: dict) -> str:
@@ -270,48 +281,41 @@ def _markdown(report: dict) -> str:
     for name, v in report["table1"].items():
         lines.append(f"| {name} | " + " | ".join(f"{v[m]:.2f}" for m in TABLE1_METRICS) + " |")
     heads = report["heads"]
-    Ls = list(heads)
-    lines += ["", "## Table II: the number of attention heads L", "", "| L | " + " | ".join(map(str, Ls)) + " |",
-              "|---|" + "---:|" * len(Ls)]
-    for key, title in (("minADE_L", "MinADE_L"), ("minFDE_L", "MinFDE_L"), ("missrate_L_2", "MissRate_L,2")):
-        lines.append(f"| {title} | " + " | ".join(f"{heads[L][key]:.2f}" for L in Ls) + " |")
+    lines += _table2(heads, lambda L, k: f"{heads[L][k]:.2f}", "## Table II: the number of attention heads L")
     paper = {L: i for i, L in enumerate(PAPER_TABLE2["L"])}
-    if all(L in paper for L in Ls):
-        lines += ["", "The paper's, on nuScenes:", "", "| L | " + " | ".join(map(str, Ls)) + " |",
-                  "|---|" + "---:|" * len(Ls)]
-        for key, title in (("minADE_L", "MinADE_L"), ("minFDE_L", "MinFDE_L"), ("missrate_L_2", "MissRate_L,2")):
-            lines.append(f"| {title} | " + " | ".join(f"{PAPER_TABLE2[key][paper[L]]:.2f}" for L in Ls) + " |")
-    lines += ["", "## The paper's orderings", ""]
-    lines += [f"- {verdict(ok, bold=True)}: {what}" for what, ok in report["orderings"].items()]
-    lines += [""] + [f"![{f[:-4]}]({f})\n" for f in report["figures"]]
-    return "\n".join(lines)
+    if all(L in paper for L in heads):
+        lines += _table2(heads, lambda L, k: f"{PAPER_TABLE2[k][paper[L]]:.2f}", "The paper's, on nuScenes:")
+    return "\n".join(lines + _tail(report, "## The paper's orderings"))
 
 
 def _figures(out: Path, curves: dict[str, dict[str, float]], heads: dict[int, dict[str, float]], label: str) -> None:
-    """The comparison figures of the variants present (``curves``: run name -> curve) and heads.png
-    (``heads``: L -> minADE_L, minFDE_L, missrate_L_2), as ``label``, beside the paper's Table II."""
+    """The comparison figures of the variants present (``curves``: run name -> curve; a figure of
+    another run's variants left in ``out`` is removed) and heads.png (``heads``: L -> minADE_L,
+    minFDE_L, missrate_L_2), as ``label``, beside the paper's Table II."""
     from .evaluate import KS
     from .media import write_png
     from .plots import line_panels
 
     out.mkdir(parents=True, exist_ok=True)
     panels = [("MinADE_k (m)", "minADE_{}"), ("MissRate_k,2", "missrate_{}_2"), ("Off-road rate (top k)", "offroad_{}")]
-    for fname in _figure_names(curves):
-        if fname in FIGURES:
-            write_png(out / fname, line_panels(panels, {m: curves[m] for m in FIGURES[fname] if m in curves}, KS))
+    drawn = _figure_names(curves)
+    for fname, models in FIGURES.items():
+        if fname in drawn:
+            write_png(out / fname, line_panels(panels, {m: curves[m] for m in models if m in curves}, KS))
+        else:  # this tool's own figure of an earlier run with other variants: it would contradict the report
+            (out / fname).unlink(missing_ok=True)
     Ls = sorted(int(L) for L in heads)
-    series = {label: {f"{k}_{L}": heads[L][k] for L in Ls for k in heads[Ls[0]]}}
+    keys = [k for k, _ in TABLE2_ROWS]
+    series = {label: {f"{k}_{L}": heads[L][k] for L in Ls for k in keys}}
     if all(L in PAPER_TABLE2["L"] for L in Ls):
-        series["paper (nuScenes)"] = {f"{k}_{L}": PAPER_TABLE2[k][PAPER_TABLE2["L"].index(L)]
-                                      for L in Ls for k in ("minADE_L", "minFDE_L", "missrate_L_2")}
-    img = line_panels([("MinADE_L (m)", "minADE_L_{}"), ("MinFDE_L (m)", "minFDE_L_{}"),
-                       ("MissRate_L,2", "missrate_L_2_{}")], series, Ls, xlabel="L")
+        series["paper (nuScenes)"] = {f"{k}_{L}": PAPER_TABLE2[k][PAPER_TABLE2["L"].index(L)] for L in Ls for k in keys}
+    img = line_panels([(f"{name} (m)" if k != "missrate_L_2" else name, f"{k}_{{}}") for k, name in TABLE2_ROWS],
+                      series, Ls, xlabel="L")
     write_png(out / "heads.png", img)
 
 
-def _write(out: Path, report: dict, rep: dict) -> None:
-    curves = {m: rep["curves"][_label(m, rep)] for m in report["table1"] if m != "cv"}
-    _figures(out, curves, report["heads"], "this benchmark")
+def _write_report(out: Path, report: dict, md: str) -> None:
+    """``ablation.json`` (Table II's L as strings, as JSON keys are) and ``ablation.md``."""
     as_json = {**report, "heads": {str(L): v for L, v in report["heads"].items()}}
     _atomic_write_bytes(out / "ablation.json", (json.dumps(as_json, indent=2) + "\n").encode())
-    _atomic_write_bytes(out / "ablation.md", _markdown(report).encode())
+    _atomic_write_bytes(out / "ablation.md", md.encode())

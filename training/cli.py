@@ -177,7 +177,7 @@ def _ablate(args: argparse.Namespace) -> int:
 
     heads = ints("--heads", args.heads)
     seeds = ints("--seeds", args.seeds) if args.seeds is not None else None
-    variants = VARIANTS if args.variants is None else tuple(v.strip() for v in args.variants.split(",") if v.strip())
+    variants = VARIANTS if args.variants is None else tuple(v.strip() for v in args.variants.split(","))
     rep = ablate(args.data, args.out, config=args.config, overrides=_parse_sets(args.set), device=args.device,
                  split=args.split, heads=heads, variants=variants, seeds=seeds, workers=args.workers,
                  max_instances=args.max_instances, progress=not args.quiet)
@@ -366,7 +366,8 @@ def build_parser() -> argparse.ArgumentParser:
     a = sub.add_parser("ablate", help="the paper's ablations of MHA-JAM (variants and the number of heads): "
                        "train (resumable), evaluate, ablation.md/json and figures")
     a.add_argument("--data", required=True, help="dataset folder")
-    a.add_argument("--out", required=True, help="report folder (runs go to OUT/runs; a half-done sweep resumes)")
+    a.add_argument("--out", required=True, help="report folder (runs go to OUT/runs, with --seeds to "
+                   "OUT/seed<S>/runs; a half-done sweep resumes)")
     a.add_argument("--config", default="default", help="training preset or JSON file, as jam train")
     a.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a TrainConfig field, as jam train")
     a.add_argument("--heads", default="1,4,8,12,16,20", help="the L of the heads sweep (16 alone: no sweep)")

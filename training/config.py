@@ -137,6 +137,12 @@ def train_config(name_or_path: str, model_name: str | None = None, **overrides: 
     raster.fade_history=false`` keeps the paper's 0.1 m/px. With ``model_name``, a preset's settings
     for that model's family come in too (:data:`PRESET_MODEL_OVERRIDES`: ``--config paper`` gives
     MHA-JAM the paper's trunk and input), under the overrides."""
+    return TrainConfig.from_dict(deep_merge(config_fields(name_or_path, model_name), overrides))
+
+
+def config_fields(name_or_path: str, model_name: str | None = None) -> dict[str, Any]:
+    """The TrainConfig fields that a preset or a JSON file sets (before any override; see
+    :func:`train_config`), as a dict."""
     if name_or_path in TRAIN_PRESETS:
         data = json.loads(json.dumps(TRAIN_PRESETS[name_or_path]))
         for prefix, model in PRESET_MODEL_OVERRIDES.get(name_or_path, {}).items():
@@ -155,7 +161,7 @@ def train_config(name_or_path: str, model_name: str | None = None, **overrides: 
     else:
         raise ValueError(f"unknown training config {name_or_path!r}; presets: {', '.join(TRAIN_PRESETS)} "
                          "(or a path to a JSON file)")
-    return TrainConfig.from_dict(deep_merge(data, overrides))
+    return data
 
 
 def deep_merge(a: dict, b: dict) -> dict:

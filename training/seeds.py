@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import statistics
 
-__all__ = ["METRICS", "TABLE1", "pool", "head_to_head", "paired", "markdown"]
+__all__ = ["METRICS", "TABLE1", "pool", "summary", "head_to_head", "paired", "markdown"]
 
 #: the metrics pooled per variant (mean, sd, ranking)
 METRICS = ("minADE_1", "minADE_5", "minADE_10", "missrate_5_2", "offroad_rate")
@@ -40,13 +40,19 @@ def pool(seeds: dict[int, dict[str, dict[str, float]]], models: list[str]) -> di
             missing = [k for k in METRICS if k not in seeds[s][m]]
             if missing:
                 raise ValueError(f"{m!r} at seed {s} has no {', '.join(missing)}")
-        out["models"][m] = {k: {"per_seed": {str(s): seeds[s][m][k] for s in have},
-                                "mean": statistics.mean(seeds[s][m][k] for s in have),
-                                "sd": statistics.stdev(seeds[s][m][k] for s in have)} for k in METRICS}
+        out["models"][m] = {k: summary({s: seeds[s][m][k] for s in have}) for k in METRICS}
     for k in METRICS:
         out["ranking"][k] = sorted(models, key=lambda m: out["models"][m][k]["mean"])
     out["head_to_head"] = head_to_head(seeds, models)
     return out
+
+
+def summary(per_seed: dict[int, float]) -> dict:
+    """One metric over the seeds: ``per_seed`` (keyed by the seed as a string, as in JSON), ``mean``
+    and the sample ``sd`` (2 seeds or more)."""
+    vals = list(per_seed.values())
+    return {"per_seed": {str(s): v for s, v in per_seed.items()}, "mean": statistics.mean(vals),
+            "sd": statistics.stdev(vals)}
 
 
 def head_to_head(seeds: dict[int, dict[str, dict[str, float]]], models: list[str]) -> dict:

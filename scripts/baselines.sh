@@ -91,6 +91,13 @@ done
 # MHA-JAM (off-road) at the class's own lambda_or = 1, seed 0 (offroad/lambda1/; the two weights compared on val in
 # offroad/val/)
 train_once scene-or1 mha-jam-offroad "${SCENE[@]}"
+# a fourth seed of MHA-JAM and MHA-SAM only, the pair three seeds do not separate (seed3/; the two pooled over seeds 0-3
+# in seeds4-jam-sam*)
+for m in mha-jam mha-sam; do train_once "scene-$m-s3" "$m" "${SCENE[@]}" --set seed=3; done
+# MHA-JAM (off-road) at lambda_or = 0.5, seed 1 (offroad/seed1/), and at 0.7, seed 0 (offroad/lambda07/, with its val
+# row beside offroad/val/'s two weights)
+train_once scene-or05-s1 mha-jam-offroad "${SCENE[@]}" --set model.offroad_weight=0.5 --set seed=1
+train_once scene-or07 mha-jam-offroad "${SCENE[@]}" --set model.offroad_weight=0.7
 MODELS=cv,oracle,mha-jam,mha-jam-offroad,mha-jam-mlp,mha-jam-offroad-mlp,mtp,multipath,covernet
 .venv/bin/jam evaluate --data "$DATA" --split test --models "$MODELS" \
   --runs "$RUNS" --device "$DEVICE" --out "$OUT"
@@ -174,6 +181,25 @@ done
   --models "cv,$RUNS/scene-or05,$RUNS/scene-or1"
 eval_both "$P20/offroad/lambda1" "cv,$RUNS/scene-or1"
 cp "$RUNS/scene-or1/metrics.jsonl" "$P20/offroad/lambda1/train_mha-jam-offroad.jsonl"
+eval_both "$P20/offroad/lambda07" "cv,$RUNS/scene-or07"
+.venv/bin/jam evaluate --data "$DATA" --split val --device "$DEVICE" --out "$P20/offroad/lambda07/val" \
+  --models "cv,$RUNS/scene-or07"
+cp "$RUNS/scene-or07/metrics.jsonl" "$P20/offroad/lambda07/train_mha-jam-offroad.jsonl"
+eval_both "$P20/offroad/seed1" "cv,$RUNS/scene-or05-s1"
+.venv/bin/jam evaluate --data "$DATA" --split val --device "$DEVICE" --out "$P20/offroad/seed1/val" \
+  --models "cv,$RUNS/scene-or05-s1"
+cp "$RUNS/scene-or05-s1/metrics.jsonl" "$P20/offroad/seed1/train_mha-jam-offroad.jsonl"
+# seed 3's MHA-JAM and MHA-SAM, and the two pooled over seeds 0-3
+models=cv,$RUNS/scene-mha-jam-s3,$RUNS/scene-mha-sam-s3
+eval_both "$P20/seed3" "$models"
+.venv/bin/jam evaluate --data "$DATA" --split val --device "$DEVICE" --out "$P20/seed3/val" --models "$models"
+for m in mha-jam mha-sam; do cp "$RUNS/scene-$m-s3/metrics.jsonl" "$P20/seed3/train_$m.jsonl"; done
+for sub in "" /test_unseen /val; do
+  reports=()
+  for seed in "${SEEDS20[@]}" 3; do reports+=("$seed=$P20/seed$seed$sub/table1.json"); done
+  .venv/bin/python scripts/ablation_seeds.py "$P20/seeds4-jam-sam${sub//\//-}.md" "$P20/seeds4-jam-sam${sub//\//-}.json" \
+    "${reports[@]}" --models mha-jam,mha-sam
+done
 cp "$RUNS/scene-or05/metrics.jsonl" "$P20/offroad/train_mha-jam-offroad.jsonl"
 mkdir -p "$P20/offroad/refit-ade"
 cp "$RUNS/scene-or05-refit-ade/refit.json" "$RUNS/scene-or05-refit-ade/metrics.jsonl" "$P20/offroad/refit-ade/"

@@ -126,8 +126,7 @@ def ablate(data: str | os.PathLike, out: str | os.PathLike, *, config: str = "de
     for n in variants:  # each variant's curves, averaged over the seeds
         per = [evals[s]["curves"][_label(n, evals[s])] for s in seeds]
         curves[n] = {k: sum(c[k] for c in per) / len(per) for k in per[0]}
-    heads_mean = {L: {k: v["mean"] for k, v in d.items()} for L, d in pooled["heads"].items()}
-    _figures(out, curves, heads_mean, f"this benchmark, mean of {len(seeds)} seeds")
+    _figures(out, curves, _means(pooled["heads"]), f"this benchmark, mean of {len(seeds)} seeds")
     _write_report(out, pooled, _pooled_markdown(pooled))
     return pooled
 
@@ -214,8 +213,6 @@ def _pooled_report(reports: dict[int, dict], variants: tuple[str, ...], heads: t
     """The seeds' reports pooled: the variants' Table I rows (:func:`training.seeds.pool`, MHA-JAM
     head to head with the others), Table II's per-seed values, means and sds, and each ordering
     (:func:`_orderings`) on the means, with the number of seeds it holds at."""
-    import statistics
-
     from .seeds import pool, summary
 
     seeds = sorted(reports)
@@ -224,13 +221,17 @@ def _pooled_report(reports: dict[int, dict], variants: tuple[str, ...], heads: t
     p = pool({s: reports[s]["table1"] for s in seeds}, models)
     sweep = {L: {k: summary({s: reports[s]["heads"][L][k] for s in seeds}) for k in first["heads"][L]}
              for L in sorted(heads)}
-    means = {m: {k: statistics.mean(reports[s]["table1"][m][k] for s in seeds) for k in first["table1"][m]}
-             for m in models}
-    on_means = _orderings(means, {L: {k: d["mean"] for k, d in row.items()} for L, row in sweep.items()})
+    # the pooled metrics hold every one the orderings read (ORDERING_METRICS and the off-road rate)
+    on_means = _orderings(_means(p["models"]), _means(sweep))
     orderings = {what: {"on_means": ok, "holds_at": sum(reports[s]["orderings"][what] for s in seeds),
                         "n": len(seeds)} for what, ok in on_means.items()}
     return {"split": first["split"], "instances": first["instances"], "seeds": seeds, "pooled": p,
             "heads": sweep, "orderings": orderings, "figures": first["figures"]}
+
+
+def _means(pooled: dict) -> dict:
+    """``{row: {metric: mean}}`` from ``{row: {metric: summary}}`` (:func:`training.seeds.summary`)."""
+    return {r: {k: d["mean"] for k, d in row.items()} for r, row in pooled.items()}
 
 
 def verdict(ordering: bool | dict[str, Any], bold: bool = False) -> str:

@@ -28,6 +28,13 @@ MTP, MHA-JAM mlp, MHA-JAM, ...), so their ratios are side by side even on a nois
   and without gradients at 256 rows ``decoder_fused_autocast_infer_ms_256_rows`` (autocast's fused
   LSTM: the model's inference path there) and ``decoder_const_autocast_infer_ms_256_rows`` (the
   constant-input loop run under autocast, its matmuls and gates in bf16; the model does not take it).
+* where the time goes (``infer_stages_ms``, ``train_stages_ms`` and MTP's ``mtp_*_stages_ms``): the
+  same calls with each stage's module timed by forward hooks (:class:`StageTimer`: the CNN
+  ``backbone``, the trajectory ``encoder``, the ``attention``, the mode ``classifier`` and the
+  ``decoder`` with its output layer; in training also the ``loss``, the ``backward`` and
+  ``clip_and_adam``; ``other`` is the code between them, e.g. the social tensor's gathers and the
+  Gaussian parameters), medians over ``--blocks`` x ``--steps`` calls, the four interleaved. MTP's
+  head is ``other``.
 * paper: MHA-JAM's paper config (500x500 raster at 0.1 m/px, resized to 224x224, ResNet-50 cut
   after conv3_x: 28x28x512) vs MTP on the same trunk fed 224x224 directly (MTP has no resize; the
   resize is MHA-JAM's cost, counted in its figure).
@@ -113,38 +120,110 @@ def _median_rates(fns: dict, n_items: int, blocks: int, steps: int) -> dict[str,
     return {k: statistics.median(v) for k, v in rates.items()}
 
 
-def train_step(name: str, cfg: dict, batch: dict, bf16: bool):
+class StageTimer:
+    """Where one call's time goes: ``stages`` maps a stage's name to the submodules whose forwards
+    make it up (forward pre- and post-hooks read the clock around each; a stage's modules must not
+    nest). Wrap each call in :meth:`call`; ``marks`` (name -> seconds) takes phases the caller times
+    itself (the backward, the optimizer step). :meth:`medians` gives the median milliseconds per
+    call of each stage and mark, of ``other`` (the whole call less the stages and marks: the code
+    between the modules) and of ``total``."""
+
+    def __init__(self, stages: dict[str, list[torch.nn.Module]]):
+        self.names = list(stages)
+        self.samples: dict[str, list[float]] = {}
+        self._now: dict[str, float] = {}
+        self._t0: dict[torch.nn.Module, float] = {}
+        for name, modules in stages.items():
+            for m in modules:
+                m.register_forward_pre_hook(self._pre)
+                m.register_forward_hook(lambda mod, args, out, name=name: self._post(mod, name))
+
+    def _pre(self, module, args) -> None:
+        self._t0[module] = time.perf_counter()
+
+    def _post(self, module, name: str) -> None:
+        self._now[name] = self._now.get(name, 0.0) + time.perf_counter() - self._t0.pop(module)
+
+    @contextlib.contextmanager
+    def call(self):
+        self._now = {}
+        marks: dict[str, float] = {}
+        t0 = time.perf_counter()
+        yield marks
+        total = time.perf_counter() - t0
+        parts = {**{n: self._now.get(n, 0.0) for n in self.names}, **marks}
+        for k, v in {**parts, "other": total - sum(parts.values()), "total": total}.items():
+            self.samples.setdefault(k, []).append(v)
+
+    def medians(self) -> dict[str, float]:
+        return {k: 1000.0 * statistics.median(v) for k, v in self.samples.items()}
+
+
+#: the stages of each model's forward that :class:`StageTimer` times (attribute names; absent ones skipped)
+STAGES = {"backbone": ("backbone",), "encoder": ("encoder",), "attention": ("attn", "attn_agents", "attn_map"),
+          "classifier": ("prob",), "decoder": ("decoder", "out")}
+
+
+def stage_timer(model: torch.nn.Module) -> StageTimer:
+    """A :class:`StageTimer` on the :data:`STAGES` a model has (MTP: its backbone only)."""
+    stages = {k: [getattr(model, a) for a in attrs if isinstance(getattr(model, a, None), torch.nn.Module)]
+              for k, attrs in STAGES.items()}
+    return StageTimer({k: v for k, v in stages.items() if v})
+
+
+def train_step(name: str, cfg: dict, batch: dict, bf16: bool, timer: bool = False):
     """One training step of a fresh model (forward, loss, backward, clipping, Adam as ``jam train``
-    builds it), as a closure."""
+    builds it), as a closure. ``timer``: also return a :func:`stage_timer` on the model that every
+    step reports to, with the loss, the backward and the clipping plus Adam step as marks."""
     torch.manual_seed(0)
     model = build_model(name, cfg).to(memory_format=torch.channels_last).train()
     opt = make_optimizer(model, TrainConfig())
     amp = (lambda: torch.autocast("cpu", dtype=torch.bfloat16)) if bf16 else contextlib.nullcontext
+    st = stage_timer(model) if timer else None
 
     def step():
-        with amp():
-            o = model(batch)
-        o = {k: v.float() for k, v in o.items()}  # as the training loop does
-        loss = model.loss(o, batch)["loss"]
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
-        opt.step()
+        with st.call() if st else contextlib.nullcontext({}) as marks:
+            with amp():
+                o = model(batch)
+            o = {k: v.float() for k, v in o.items()}  # as the training loop does
+            t = time.perf_counter()
+            loss = model.loss(o, batch)["loss"]
+            t, marks["loss"] = time.perf_counter(), time.perf_counter() - t
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            t, marks["backward"] = time.perf_counter(), time.perf_counter() - t
+            torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+            opt.step()
+            marks["clip_and_adam"] = time.perf_counter() - t
 
-    return step
+    return (step, st) if timer else step
 
 
-def infer_call(name: str, cfg: dict, batch: dict, bf16: bool):
-    """``model(batch)`` of a fresh model in eval mode under ``no_grad``, as a closure."""
+def infer_call(name: str, cfg: dict, batch: dict, bf16: bool, timer: bool = False):
+    """``model(batch)`` of a fresh model in eval mode under ``no_grad``, as a closure. ``timer``:
+    also return a :func:`stage_timer` on the model that every call reports to."""
     torch.manual_seed(0)
     model = build_model(name, cfg).to(memory_format=torch.channels_last).eval()
     amp = (lambda: torch.autocast("cpu", dtype=torch.bfloat16)) if bf16 else contextlib.nullcontext
+    st = stage_timer(model) if timer else None
 
     def call():
-        with torch.no_grad(), amp():
+        with st.call() if st else contextlib.nullcontext(), torch.no_grad(), amp():
             model(batch)
 
-    return call
+    return (call, st) if timer else call
+
+
+def _rounded(v):
+    """``v`` with every float, also inside dicts, rounded to 3 decimals (the JSON line)."""
+    if isinstance(v, dict):
+        return {k: _rounded(x) for k, x in v.items()}
+    return round(v, 3) if isinstance(v, float) else v
+
+
+def _stage_line(label: str, ms: dict[str, float]) -> str:
+    parts = " + ".join(f"{k} {v:.1f}" for k, v in ms.items() if k != "total")
+    return f"{label} {ms['total']:.1f} ms = {parts}"
 
 
 def decoder_ms(rows: int, train: bool, blocks: int, steps: int, bf16: bool = False) -> dict[str, float]:
@@ -214,7 +293,7 @@ def main() -> None:
     print(f"threads {torch.get_num_threads()}; glibc malloc thresholds: {malloc}; "
           f"matmul 512^3: fp32 {probe['fp32_gflops']:.0f} GFLOP/s, "
           f"bf16 {probe['bf16_gflops']:.0f} GFLOP/s -> bf16 autocast {'on' if bf16 else 'off'}")
-    res: dict[str, float | bool | None] = {}
+    res: dict[str, float | bool | dict | None] = {}
     nf = args.neighbours
     b32, b16 = synthetic_batch(32, 100, 100, neighbours=nf), synthetic_batch(16, 100, 100, seed=1, neighbours=nf)
     n_nb = int(b32["neighbour_class"].ge(0).sum())
@@ -236,6 +315,24 @@ def main() -> None:
     mtr_, mit_ = res["mlp_train_samples_per_second"], res["mlp_infer_ms_16_targets"]
     print(f"  mlp decoder: train {mtr_:.1f} samples/s ({mtr_ / mtr:.2f}x MTP), "
           f"infer {mit_:.1f} ms ({mit_ / mit:.2f}x MTP)")
+    # where the time goes: each stage's module timed by hooks, the models interleaved as above
+    timed = {}
+    for k, (n, c) in list(models.items())[:2]:
+        timed[f"{k}infer_stages_ms"] = infer_call(n, c, b16, bf16, timer=True)
+        timed[f"{k}train_stages_ms"] = train_step(n, c, b32, bf16, timer=True)
+    for fn, st in timed.values():
+        fn()
+        st.samples.clear()
+    for _ in range(args.blocks):
+        for fn, _st in timed.values():
+            for _ in range(args.steps):
+                fn()
+    print("  where the time goes (median ms per call; each stage's module timed by forward hooks, other: the code "
+          "between them):")
+    for key, (_fn, st) in timed.items():
+        res[key] = st.medians()
+        what = "inference, 16 targets" if "infer" in key else "training step, batch 32"
+        print("    " + _stage_line(f"{'MTP' if key.startswith('mtp_') else 'MHA-JAM'} {what}:", res[key]))
     for key, rows, train in (("train_ms_512_rows", 512, True), ("infer_ms_256_rows", 256, False)):
         for k, v in decoder_ms(rows, train, args.blocks, 3 * args.steps, bf16).items():
             res[f"decoder_{k}_{key}"] = v
@@ -268,7 +365,7 @@ def main() -> None:
     res["bf16_autocast"] = bf16
     res["neighbours"] = nf
     res["malloc"] = malloc
-    print(json.dumps({k: (round(v, 3) if isinstance(v, float) else v) for k, v in res.items()}))
+    print(json.dumps(_rounded(res)))
 
 
 if __name__ == "__main__":

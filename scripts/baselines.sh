@@ -98,6 +98,10 @@ for m in mha-jam mha-sam; do train_once "scene-$m-s3" "$m" "${SCENE[@]}" --set s
 # row beside offroad/val/'s two weights)
 train_once scene-or05-s1 mha-jam-offroad "${SCENE[@]}" --set model.offroad_weight=0.5 --set seed=1
 train_once scene-or07 mha-jam-offroad "${SCENE[@]}" --set model.offroad_weight=0.7
+# and at lambda_or = 0.5, seeds 2 and 3 (offroad/seed2/, offroad/seed3/; the four seeds pooled in offroad/seeds*)
+for seed in 2 3; do
+  train_once "scene-or05-s$seed" mha-jam-offroad "${SCENE[@]}" --set model.offroad_weight=0.5 --set seed="$seed"
+done
 MODELS=cv,oracle,mha-jam,mha-jam-offroad,mha-jam-mlp,mha-jam-offroad-mlp,mtp,multipath,covernet
 .venv/bin/jam evaluate --data "$DATA" --split test --models "$MODELS" \
   --runs "$RUNS" --device "$DEVICE" --out "$OUT"
@@ -189,6 +193,12 @@ eval_both "$P20/offroad/seed1" "cv,$RUNS/scene-or05-s1"
 .venv/bin/jam evaluate --data "$DATA" --split val --device "$DEVICE" --out "$P20/offroad/seed1/val" \
   --models "cv,$RUNS/scene-or05-s1"
 cp "$RUNS/scene-or05-s1/metrics.jsonl" "$P20/offroad/seed1/train_mha-jam-offroad.jsonl"
+for seed in 2 3; do
+  eval_both "$P20/offroad/seed$seed" "cv,$RUNS/scene-or05-s$seed"
+  .venv/bin/jam evaluate --data "$DATA" --split val --device "$DEVICE" --out "$P20/offroad/seed$seed/val" \
+    --models "cv,$RUNS/scene-or05-s$seed"
+  cp "$RUNS/scene-or05-s$seed/metrics.jsonl" "$P20/offroad/seed$seed/train_mha-jam-offroad.jsonl"
+done
 # seed 3's MHA-JAM and MHA-SAM, and the two pooled over seeds 0-3
 models=cv,$RUNS/scene-mha-jam-s3,$RUNS/scene-mha-sam-s3
 eval_both "$P20/seed3" "$models"
@@ -199,6 +209,16 @@ for sub in "" /test_unseen /val; do
   for seed in "${SEEDS20[@]}" 3; do reports+=("$seed=$P20/seed$seed$sub/table1.json"); done
   .venv/bin/python scripts/ablation_seeds.py "$P20/seeds4-jam-sam${sub//\//-}.md" "$P20/seeds4-jam-sam${sub//\//-}.json" \
     "${reports[@]}" --models mha-jam,mha-sam
+done
+# MHA-JAM (off-road) at lambda_or = 0.5 beside MHA-JAM, both over seeds 0-3 (offroad/seeds*)
+for sub in "" /test_unseen /val; do
+  reports=()
+  for seed in 0 1 2 3; do
+    page="$P20/offroad/seed$seed"; [ "$seed" = 0 ] && page="$P20/offroad"
+    reports+=("$seed=$page$sub/table1.json" "$seed=$P20/seed$seed$sub/table1.json")
+  done
+  .venv/bin/python scripts/ablation_seeds.py "$P20/offroad/seeds${sub//\//-}.md" "$P20/offroad/seeds${sub//\//-}.json" \
+    "${reports[@]}" --models mha-jam-offroad,mha-jam
 done
 cp "$RUNS/scene-or05/metrics.jsonl" "$P20/offroad/train_mha-jam-offroad.jsonl"
 mkdir -p "$P20/offroad/refit-ade"

@@ -1,10 +1,10 @@
 #!/usr/bin/env bash
 # Reproduce results/nuscenes: MHA-JAM and the paper's baselines on the nuscenes preset (32,186 / 8,560 / 9,041
 # instances), Table I on test and on test_unseen (layouts never seen in training).
-# About 27 hours on 2 idle CPU cores (each MHA-JAM ~1 hour, ~45 min with the mlp decoder; the 12-epoch pair
+# About 31 hours on 2 idle CPU cores (each MHA-JAM ~1 hour, ~45 min with the mlp decoder; the 12-epoch pair
 # ~1.5 hours, the 20-epoch default MHA-JAM ~1 hour, MHA-JAM (off-road) ~1.3 hours, MTP ~25 min: it stops early; the
 # two scaled 20-epoch runs ~1 hour each, their classifier refits a few minutes each, the classifier-norm runs ~1, ~1.3,
-# ~1.1, ~0.6-1.1 and ~1 hours, the fourteen paper's-map 20-epoch runs ~45 min each);
+# ~1.1, ~0.6-1.1 and ~1 hours, the twenty paper's-map 20-epoch runs ~45 min each);
 # pass a device to use a GPU: bash scripts/baselines.sh cuda
 set -euo pipefail
 cd "$(dirname "$0")/.."

@@ -33,8 +33,8 @@ MTP, MHA-JAM mlp, MHA-JAM, ...), so their ratios are side by side even on a nois
   ``backbone``, the trajectory ``encoder``, the ``attention``, the mode ``classifier`` and the
   ``decoder`` with its output layer; in training also the ``loss``, the ``backward`` and
   ``clip_and_adam``; ``other`` is the code between them, e.g. the social tensor's gathers and the
-  Gaussian parameters), medians over ``--blocks`` x ``--steps`` calls, the four interleaved. MTP's
-  head is ``other``.
+  Gaussian parameters), medians over ``--blocks`` x ``--steps`` calls after two warm-ups, the four
+  interleaved. MTP's head is ``other``.
 * paper: MHA-JAM's paper config (500x500 raster at 0.1 m/px, resized to 224x224, ResNet-50 cut
   after conv3_x: 28x28x512) vs MTP on the same trunk fed 224x224 directly (MTP has no resize; the
   resize is MHA-JAM's cost, counted in its figure).
@@ -186,15 +186,15 @@ def train_step(name: str, cfg: dict, batch: dict, bf16: bool, timer: bool = Fals
             with amp():
                 o = model(batch)
             o = {k: v.float() for k, v in o.items()}  # as the training loop does
-            t = time.perf_counter()
+            t0 = time.perf_counter()
             loss = model.loss(o, batch)["loss"]
-            t, marks["loss"] = time.perf_counter(), time.perf_counter() - t
+            t1 = time.perf_counter()
             opt.zero_grad(set_to_none=True)
             loss.backward()
-            t, marks["backward"] = time.perf_counter(), time.perf_counter() - t
+            t2 = time.perf_counter()
             torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
             opt.step()
-            marks["clip_and_adam"] = time.perf_counter() - t
+            marks.update(loss=t1 - t0, backward=t2 - t1, clip_and_adam=time.perf_counter() - t2)
 
     return (step, st) if timer else step
 
@@ -317,16 +317,14 @@ def main() -> None:
           f"infer {mit_:.1f} ms ({mit_ / mit:.2f}x MTP)")
     # where the time goes: each stage's module timed by hooks, the models interleaved as above
     timed = {}
-    for k, (n, c) in list(models.items())[:2]:
+    for k in ("", "mtp_"):
+        n, c = models[k]
         timed[f"{k}infer_stages_ms"] = infer_call(n, c, b16, bf16, timer=True)
         timed[f"{k}train_stages_ms"] = train_step(n, c, b32, bf16, timer=True)
-    for fn, st in timed.values():
+    for fn, st in timed.values():  # a first call each, not counted
         fn()
         st.samples.clear()
-    for _ in range(args.blocks):
-        for fn, _st in timed.values():
-            for _ in range(args.steps):
-                fn()
+    _median_rates({k: fn for k, (fn, _st) in timed.items()}, 1, args.blocks, args.steps)  # the timers keep the calls
     print("  where the time goes (median ms per call; each stage's module timed by forward hooks, other: the code "
           "between them):")
     for key, (_fn, st) in timed.items():

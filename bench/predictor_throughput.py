@@ -33,7 +33,7 @@ MTP, MHA-JAM mlp, MHA-JAM, ...), so their ratios are side by side even on a nois
   ``backbone``, the trajectory ``encoder``, the ``attention``, the mode ``classifier`` and the
   ``decoder`` with its output layer; in training also the ``loss``, the ``backward`` and
   ``clip_and_adam``; ``other`` is the code between them, e.g. the social tensor's gathers and the
-  Gaussian parameters), medians over ``--blocks`` x ``--steps`` calls after two warm-ups, the four
+  Gaussian parameters), medians over ``--blocks`` x ``--steps`` + 1 calls after a warm-up, the four
   interleaved. MTP's head is ``other``.
 * paper: MHA-JAM's paper config (500x500 raster at 0.1 m/px, resized to 224x224, ResNet-50 cut
   after conv3_x: 28x28x512) vs MTP on the same trunk fed 224x224 directly (MTP has no resize; the

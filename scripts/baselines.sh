@@ -98,9 +98,11 @@ for m in mha-jam mha-sam; do train_once "scene-$m-s3" "$m" "${SCENE[@]}" --set s
 # row beside offroad/val/'s two weights)
 train_once scene-or05-s1 mha-jam-offroad "${SCENE[@]}" --set model.offroad_weight=0.5 --set seed=1
 train_once scene-or07 mha-jam-offroad "${SCENE[@]}" --set model.offroad_weight=0.7
-# and at lambda_or = 0.5, seeds 2 and 3 (offroad/seed2/, offroad/seed3/; the four seeds pooled in offroad/seeds*)
+# and at lambda_or = 0.5, seeds 2 and 3, each also with its classifier refit to --target ade (offroad/seed2/,
+# offroad/seed3/; the four seeds pooled in offroad/seeds*)
 for seed in 2 3; do
   train_once "scene-or05-s$seed" mha-jam-offroad "${SCENE[@]}" --set model.offroad_weight=0.5 --set seed="$seed"
+  refit_ade "scene-or05-s$seed"
 done
 MODELS=cv,oracle,mha-jam,mha-jam-offroad,mha-jam-mlp,mha-jam-offroad-mlp,mtp,multipath,covernet
 .venv/bin/jam evaluate --data "$DATA" --split test --models "$MODELS" \
@@ -194,10 +196,13 @@ eval_both "$P20/offroad/seed1" "cv,$RUNS/scene-or05-s1"
   --models "cv,$RUNS/scene-or05-s1"
 cp "$RUNS/scene-or05-s1/metrics.jsonl" "$P20/offroad/seed1/train_mha-jam-offroad.jsonl"
 for seed in 2 3; do
-  eval_both "$P20/offroad/seed$seed" "cv,$RUNS/scene-or05-s$seed"
+  eval_both "$P20/offroad/seed$seed" "cv,$RUNS/scene-or05-s$seed,$RUNS/scene-or05-s$seed-refit-ade"
   .venv/bin/jam evaluate --data "$DATA" --split val --device "$DEVICE" --out "$P20/offroad/seed$seed/val" \
     --models "cv,$RUNS/scene-or05-s$seed"
   cp "$RUNS/scene-or05-s$seed/metrics.jsonl" "$P20/offroad/seed$seed/train_mha-jam-offroad.jsonl"
+  mkdir -p "$P20/offroad/seed$seed/refit-ade"
+  cp "$RUNS/scene-or05-s$seed-refit-ade/refit.json" "$RUNS/scene-or05-s$seed-refit-ade/metrics.jsonl" \
+    "$P20/offroad/seed$seed/refit-ade/"
 done
 # seed 3's MHA-JAM and MHA-SAM, and the two pooled over seeds 0-3
 models=cv,$RUNS/scene-mha-jam-s3,$RUNS/scene-mha-sam-s3

@@ -104,6 +104,10 @@ for seed in 2 3; do
   train_once "scene-or05-s$seed" mha-jam-offroad "${SCENE[@]}" --set model.offroad_weight=0.5 --set seed="$seed"
   refit_ade "scene-or05-s$seed"
 done
+# and at lambda_or = 0.6, seeds 0 and 1 (offroad/lambda06/seed0/, seed1/)
+for seed in 0 1; do
+  train_once "scene-or06-s$seed" mha-jam-offroad "${SCENE[@]}" --set model.offroad_weight=0.6 --set seed="$seed"
+done
 MODELS=cv,oracle,mha-jam,mha-jam-offroad,mha-jam-mlp,mha-jam-offroad-mlp,mtp,multipath,covernet
 .venv/bin/jam evaluate --data "$DATA" --split test --models "$MODELS" \
   --runs "$RUNS" --device "$DEVICE" --out "$OUT"
@@ -214,6 +218,12 @@ for sub in "" /test_unseen /val; do
   for seed in "${SEEDS20[@]}" 3; do reports+=("$seed=$P20/seed$seed$sub/table1.json"); done
   .venv/bin/python scripts/ablation_seeds.py "$P20/seeds4-jam-sam${sub//\//-}.md" "$P20/seeds4-jam-sam${sub//\//-}.json" \
     "${reports[@]}" --models mha-jam,mha-sam
+done
+for seed in 0 1; do
+  eval_both "$P20/offroad/lambda06/seed$seed" "cv,$RUNS/scene-or06-s$seed"
+  .venv/bin/jam evaluate --data "$DATA" --split val --device "$DEVICE" --out "$P20/offroad/lambda06/seed$seed/val" \
+    --models "cv,$RUNS/scene-or06-s$seed"
+  cp "$RUNS/scene-or06-s$seed/metrics.jsonl" "$P20/offroad/lambda06/seed$seed/train_mha-jam-offroad.jsonl"
 done
 # MHA-JAM (off-road) at lambda_or = 0.5 beside MHA-JAM, both over seeds 0-3 (offroad/seeds*)
 for sub in "" /test_unseen /val; do

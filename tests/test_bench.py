@@ -1,22 +1,12 @@
 """The benches' own bookkeeping (not their timings): what ``bench/predictor_throughput.py`` attributes
 to each stage of a call, read from a fake clock so the figures are exact."""
 
-import importlib.util
 import types
-from pathlib import Path
 
 import pytest
 import torch
+from helpers import load_file
 from torch import nn
-
-ROOT = Path(__file__).resolve().parents[1]
-
-
-def _bench(name: str):
-    spec = importlib.util.spec_from_file_location(name, ROOT / "bench" / f"{name}.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
 
 
 class _Clock:
@@ -41,7 +31,7 @@ class _Takes(nn.Module):
 
 @pytest.fixture
 def bench(monkeypatch):
-    pt = _bench("predictor_throughput")
+    pt = load_file("bench/predictor_throughput.py")
     clock = _Clock()
     monkeypatch.setattr(pt, "time", types.SimpleNamespace(perf_counter=clock.perf_counter))
     return pt, clock

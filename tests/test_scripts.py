@@ -1,21 +1,16 @@
 """The reporting scripts under scripts/."""
 
-import importlib.util
 import json
 import statistics
 from pathlib import Path
 
 import numpy as np
 import pytest
-
-ROOT = Path(__file__).resolve().parents[1]
+from helpers import load_file
 
 
 def _script(name: str):
-    spec = importlib.util.spec_from_file_location(name, ROOT / "scripts" / f"{name}.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_file(f"scripts/{name}.py")
 
 
 def _row(x: float) -> dict[str, float]:

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
+from helpers import load_file
 
 from predictor.registry import build_model
 from training.cli import main as jam
@@ -847,11 +848,7 @@ def test_drop_agents_clears_the_agents_and_only_them(data):
 def test_agent_reliance_probe_changes_only_the_models_that_read_agents(data, tmp_path):
     """MHA-M on the scene map sees no agent, so it scores the same without them; MHA-JAM reads them
     through the social tensor, so it does not; cv reads the target's history only."""
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location("agent_reliance", ROOT / "scripts" / "agent_reliance.py")
-    ar = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(ar)
+    ar = load_file("scripts/agent_reliance.py")
     cfg = {"model": {"hidden": 16, "modes": 4, "map_layers": "scene", "backbone": {"widths": [8, 8, 16]}}}
     runs = tmp_path / "runs"
     for name in ("mha-m", "mha-jam"):
@@ -881,11 +878,7 @@ def test_agent_reliance_probe_changes_only_the_models_that_read_agents(data, tmp
 
 
 def _agent_probe():
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location("agent_probe", ROOT / "scripts" / "agent_probe.py")
-    ap = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(ap)
+    ap = load_file("scripts/agent_probe.py")
     return ap
 
 
@@ -1025,11 +1018,7 @@ def test_agent_probe_set_encoder_ignores_slot_order_and_empty_slots(data, tmp_pa
 
 
 def test_attention_stats_measure_selectivity_and_agent_mass(data, tmp_path):
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location("attention_stats", ROOT / "scripts" / "attention_stats.py")
-    st = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(st)
+    st = load_file("scripts/attention_stats.py")
     occ = torch.zeros(2, 8, dtype=torch.bool)
     occ[0, 3] = occ[0, 5] = True  # the second instance has no agent
     probs = torch.tensor([[0.25, 0.75], [0.5, 0.5]])
@@ -1239,12 +1228,9 @@ def test_refit_classifier_keeps_the_trained_head_when_no_epoch_beats_it(data, mh
 def test_classifier_units_probe_counts_dead_units_per_variant(data, tmp_path):
     """scripts/classifier_units.py: a record at step 0 and at the last step for each variant, dead
     units within the classifier's width, the variants built as documented, bad input named."""
-    import importlib.util
     import math
 
-    spec = importlib.util.spec_from_file_location("classifier_units", ROOT / "scripts" / "classifier_units.py")
-    cu = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(cu)
+    cu = load_file("scripts/classifier_units.py")
     out = tmp_path / "units.json"
     assert cu.main(["--data", str(data), "--out", str(out), "--steps", "2", "--val-every", "4", "--workers", "0"]) == 0
     res = json.loads(out.read_text())

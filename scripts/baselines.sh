@@ -191,19 +191,17 @@ done
   --models "cv,$RUNS/scene-or05,$RUNS/scene-or1"
 eval_both "$P20/offroad/lambda1" "cv,$RUNS/scene-or1"
 cp "$RUNS/scene-or1/metrics.jsonl" "$P20/offroad/lambda1/train_mha-jam-offroad.jsonl"
-eval_both "$P20/offroad/lambda07" "cv,$RUNS/scene-or07"
-.venv/bin/jam evaluate --data "$DATA" --split val --device "$DEVICE" --out "$P20/offroad/lambda07/val" \
-  --models "cv,$RUNS/scene-or07"
-cp "$RUNS/scene-or07/metrics.jsonl" "$P20/offroad/lambda07/train_mha-jam-offroad.jsonl"
-eval_both "$P20/offroad/seed1" "cv,$RUNS/scene-or05-s1"
-.venv/bin/jam evaluate --data "$DATA" --split val --device "$DEVICE" --out "$P20/offroad/seed1/val" \
-  --models "cv,$RUNS/scene-or05-s1"
-cp "$RUNS/scene-or05-s1/metrics.jsonl" "$P20/offroad/seed1/train_mha-jam-offroad.jsonl"
+# offroad_page PAGE RUN [TEST_MODELS]: one MHA-JAM (off-road) run's page: test and test_unseen (TEST_MODELS, by
+# default cv and the run), val (cv and the run) and its training log
+offroad_page() {
+  eval_both "$1" "${3:-cv,$RUNS/$2}"
+  .venv/bin/jam evaluate --data "$DATA" --split val --device "$DEVICE" --out "$1/val" --models "cv,$RUNS/$2"
+  cp "$RUNS/$2/metrics.jsonl" "$1/train_mha-jam-offroad.jsonl"
+}
+offroad_page "$P20/offroad/lambda07" scene-or07
+offroad_page "$P20/offroad/seed1" scene-or05-s1
 for seed in 2 3; do
-  eval_both "$P20/offroad/seed$seed" "cv,$RUNS/scene-or05-s$seed,$RUNS/scene-or05-s$seed-refit-ade"
-  .venv/bin/jam evaluate --data "$DATA" --split val --device "$DEVICE" --out "$P20/offroad/seed$seed/val" \
-    --models "cv,$RUNS/scene-or05-s$seed"
-  cp "$RUNS/scene-or05-s$seed/metrics.jsonl" "$P20/offroad/seed$seed/train_mha-jam-offroad.jsonl"
+  offroad_page "$P20/offroad/seed$seed" "scene-or05-s$seed" "cv,$RUNS/scene-or05-s$seed,$RUNS/scene-or05-s$seed-refit-ade"
   mkdir -p "$P20/offroad/seed$seed/refit-ade"
   cp "$RUNS/scene-or05-s$seed-refit-ade/refit.json" "$RUNS/scene-or05-s$seed-refit-ade/metrics.jsonl" \
     "$P20/offroad/seed$seed/refit-ade/"
@@ -220,10 +218,7 @@ for sub in "" /test_unseen /val; do
     "${reports[@]}" --models mha-jam,mha-sam
 done
 for seed in 0 1; do
-  eval_both "$P20/offroad/lambda06/seed$seed" "cv,$RUNS/scene-or06-s$seed"
-  .venv/bin/jam evaluate --data "$DATA" --split val --device "$DEVICE" --out "$P20/offroad/lambda06/seed$seed/val" \
-    --models "cv,$RUNS/scene-or06-s$seed"
-  cp "$RUNS/scene-or06-s$seed/metrics.jsonl" "$P20/offroad/lambda06/seed$seed/train_mha-jam-offroad.jsonl"
+  offroad_page "$P20/offroad/lambda06/seed$seed" "scene-or06-s$seed"
 done
 # MHA-JAM (off-road) at lambda_or = 0.5 beside MHA-JAM, both over seeds 0-3 (offroad/seeds*)
 for sub in "" /test_unseen /val; do
